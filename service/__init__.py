@@ -1,0 +1,1 @@
+"""The service edge: command line, zenoh plan-and-execute, streaming loop, rerun recording and journal."""
