@@ -1,0 +1,333 @@
+"""Scenes: the cavity and the organs around the trocar port, and the radial map r(theta, phi).
+
+Frames and units: patient frame, mm, z up; the port ``p`` is on the abdominal wall and the
+cavity lies below it. Directions from the port are ``e(theta, phi) = (sin t cos f,
+sin t sin f, cos t)`` over the lower hemisphere ``theta in [pi/2, pi]`` (paper Sec.
+"Collision region in joint space").
+
+The free space is star-shaped around the port: the tip at depth ``d`` along
+``e(theta, phi)`` is free iff ``d < r(theta, phi)``, where ``r`` is the distance to the first
+forbidden surface along the ray. Because the forceps shaft lies on the same ray between the
+port and the tip, this one test covers tip and shaft exactly (FIELD-NOTES).
+
+A scene is built from analytic ellipsoids (a sphere is an ellipsoid with equal radii). Each
+primitive says which side is forbidden: the cavity wall forbids its outside, an organ its
+inside. Mesh scenes (``planning.scene_mesh``) provide the same interface by ray casting.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from planning.kinematics import ArmSetup
+
+FloatArray = NDArray[np.float64]
+
+Forbidden = Literal["inside", "outside"]
+
+
+class EllipsoidSpec(BaseModel):
+    """An axis-aligned ellipsoid; ``forbidden`` says which side the tool must not enter."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    kind: Literal["cavity", "organ"]
+    center_mm: tuple[float, float, float]
+    radii_mm: tuple[float, float, float]
+    forbidden: Forbidden
+
+    @field_validator("radii_mm")
+    @classmethod
+    def _positive(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(r) and r > 0 for r in v):
+            raise ValueError(f"radii_mm must be finite and positive, got {v}")
+        return v
+
+
+class SceneSpec(BaseModel):
+    """A scene as data: primitives plus the operating-room set-up (port and base)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    description: str
+    setup: ArmSetup
+    primitives: tuple[EllipsoidSpec, ...] = Field(min_length=1)
+    default_start_mm: tuple[float, float, float]
+    default_goal_mm: tuple[float, float, float]
+
+
+class RadialScene(Protocol):
+    """What the planners and the safety checks need from any scene (analytic or mesh)."""
+
+    name: str
+    setup: ArmSetup
+
+    @property
+    def port_mm(self) -> FloatArray: ...
+
+    def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
+        """``r`` for unit directions (N, 3) from the port, (N,), mm; ``inf`` if unbounded."""
+        ...
+
+    def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
+        """Index of the primitive (or surface patch id) hit first along each ray, (N,)."""
+        ...
+
+
+def direction(theta_rad: FloatArray, phi_rad: FloatArray) -> FloatArray:
+    """``e(theta, phi)``, shapes (N,), (N,) -> (N, 3)."""
+    st = np.sin(theta_rad)
+    return np.stack([st * np.cos(phi_rad), st * np.sin(phi_rad), np.cos(theta_rad)], axis=-1)
+
+
+def angles_of(directions: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Inverse of :func:`direction`: unit (N, 3) -> theta in [0, pi], phi in [0, 2 pi)."""
+    d = np.atleast_2d(directions)
+    theta = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
+    phi = np.mod(np.arctan2(d[:, 1], d[:, 0]), 2.0 * np.pi)
+    return theta, phi
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """Numeric form of :class:`EllipsoidSpec`."""
+
+    name: str
+    kind: str
+    center_mm: FloatArray
+    radii_mm: FloatArray
+    forbidden: Forbidden
+
+    def implicit(self, x_mm: FloatArray) -> FloatArray:
+        """``F(x) = sum(((x - c)/r)^2) - 1``, negative inside, (N, 3) -> (N,)."""
+        u = (np.atleast_2d(x_mm) - self.center_mm) / self.radii_mm
+        return np.asarray(np.einsum("ni,ni->n", u, u) - 1.0)
+
+    def implicit_grad_hess(self, x_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``grad F`` (N, 3) and ``Hess F`` (3, 3) of :meth:`implicit`."""
+        inv_r2 = 1.0 / self.radii_mm**2
+        grad = 2.0 * (np.atleast_2d(x_mm) - self.center_mm) * inv_r2
+        return grad, np.diag(2.0 * inv_r2)
+
+    def forbidden_value(self, x_mm: FloatArray) -> FloatArray:
+        """A function negative in the forbidden region and positive in free space, (N,)."""
+        f = self.implicit(x_mm)
+        return f if self.forbidden == "inside" else -f
+
+    def ray_hit_mm(self, origin_mm: FloatArray, directions: FloatArray) -> FloatArray:
+        """Distance along unit rays from ``origin`` to this surface bounding free space.
+
+        For ``forbidden='inside'`` (an organ): the first entry, ``inf`` on a miss.
+        For ``forbidden='outside'`` (the cavity wall, origin inside or on it): the exit.
+        Returns (N,) mm; only hits at ``t > 0`` count.
+        """
+        d = np.atleast_2d(directions) / self.radii_mm
+        o = (origin_mm - self.center_mm) / self.radii_mm
+        a = np.einsum("ni,ni->n", d, d)
+        b = 2.0 * d @ o
+        c = float(o @ o) - 1.0
+        disc = b * b - 4.0 * a * c
+        out = np.full(a.shape, np.inf)
+        hit = disc >= 0.0
+        sq = np.sqrt(np.where(hit, disc, 0.0))
+        t_far = (-b + sq) / (2.0 * a)
+        t_near = (-b - sq) / (2.0 * a)
+        if self.forbidden == "outside":
+            out = np.where(hit & (t_far > 0.0), t_far, 0.0)
+        else:
+            t = np.where(t_near > 0.0, t_near, np.where(t_far > 0.0, 0.0, np.inf))
+            out = np.where(hit, t, np.inf)
+        return np.asarray(out)
+
+    def surface_distance_mm(self, x_mm: FloatArray, iterations: int = 60) -> FloatArray:
+        """Unsigned Euclidean distance from points (N, 3) to the ellipsoid surface, mm.
+
+        Eberly's robust method ("Distance from a point to an ellipse, an ellipsoid, or a
+        hyperellipsoid", 2013): the closest point solves a monotone scalar equation in the
+        Lagrange parameter, found by bisection to machine precision.
+        """
+        y = np.abs(np.atleast_2d(x_mm) - self.center_mm)
+        order = np.argsort(-self.radii_mm)
+        e = self.radii_mm[order]
+        y = y[:, order]
+        z = y / e
+        g = np.einsum("ni,ni->n", z, z) - 1.0
+        r = (e[0] / e) ** 2
+        # Bisection on s for sum((r_i z_i / (s + r_i))^2) - 1 = 0.
+        s0 = z[:, -1] - 1.0
+        s1 = np.where(g < 0.0, 0.0, np.linalg.norm(r * z, axis=1) - 1.0)
+        s0 = np.where(g < 0.0, s0, 0.0)
+        for _ in range(iterations):
+            s = 0.5 * (s0 + s1)
+            ratio = r * z / (s[:, None] + r)
+            gs = np.einsum("ni,ni->n", ratio, ratio) - 1.0
+            s0 = np.where(gs > 0.0, s, s0)
+            s1 = np.where(gs > 0.0, s1, s)
+        s = 0.5 * (s0 + s1)
+        x = r * y / (s[:, None] + r)
+        dist = np.linalg.norm(x - y, axis=1)
+        return np.asarray(np.where(np.abs(g) < 1e-15, 0.0, dist))
+
+
+class AnalyticScene:
+    """A scene of analytic ellipsoids; implements :class:`RadialScene` in closed form."""
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.spec = spec
+        self.name = spec.name
+        self.setup = spec.setup
+        self.primitives = tuple(
+            Ellipsoid(
+                p.name,
+                p.kind,
+                np.asarray(p.center_mm, dtype=np.float64),
+                np.asarray(p.radii_mm, dtype=np.float64),
+                p.forbidden,
+            )
+            for p in spec.primitives
+        )
+
+    @cached_property
+    def port_mm(self) -> FloatArray:
+        """The trocar port ``p``, (3,), mm, patient frame."""
+        return np.asarray(self.setup.port_mm_patient, dtype=np.float64)
+
+    @property
+    def organs(self) -> tuple[Ellipsoid, ...]:
+        """Primitives whose inside is forbidden."""
+        return tuple(p for p in self.primitives if p.forbidden == "inside")
+
+    def _hits(self, directions: FloatArray) -> FloatArray:
+        d = np.atleast_2d(directions)
+        return np.stack([p.ray_hit_mm(self.port_mm, d) for p in self.primitives], axis=1)
+
+    def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
+        """``r(theta, phi)`` along unit directions (N, 3): the first forbidden surface, mm.
+
+        Rays with ``z >= 0`` (not into the lower hemisphere) get 0.
+        """
+        d = np.atleast_2d(directions)
+        r = np.min(self._hits(d), axis=1)
+        return np.asarray(np.where(d[:, 2] < 0.0, r, 0.0))
+
+    def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
+        """Index into :attr:`primitives` of the surface each ray hits first, (N,)."""
+        return np.asarray(np.argmin(self._hits(directions), axis=1))
+
+    def radial_map(self, theta_rad: FloatArray, phi_rad: FloatArray) -> FloatArray:
+        """``r(theta, phi)`` on angle arrays of equal shape, mm."""
+        shape = np.shape(theta_rad)
+        e = direction(np.ravel(theta_rad), np.ravel(phi_rad))
+        return self.radial_distance_mm(e).reshape(shape)
+
+    def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
+        """Exact star-shaped test for tip and shaft: depth < r(direction) - margin, (N,)."""
+        v = np.atleast_2d(tip_mm_patient) - self.port_mm
+        depth = np.linalg.norm(v, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e = v / depth[:, None]
+        r = self.radial_distance_mm(np.nan_to_num(e))
+        return np.asarray((v[:, 2] < 0.0) & (depth < r - margin_mm))
+
+    def forbidden_value(self, x_mm: FloatArray) -> FloatArray:
+        """Negative inside any forbidden region (min over primitives), (N,)."""
+        return np.min(np.stack([p.forbidden_value(x_mm) for p in self.primitives]), axis=0)
+
+    def tip_clearance_mm(self, x_mm: FloatArray) -> dict[str, FloatArray]:
+        """Distance from points (N, 3) to each primitive's surface, mm, signed.
+
+        Positive in free space, negative inside the forbidden side; keyed by name.
+        """
+        out: dict[str, FloatArray] = {}
+        for p in self.primitives:
+            d = p.surface_distance_mm(x_mm)
+            out[p.name] = np.where(p.forbidden_value(x_mm) >= 0.0, d, -d)
+        return out
+
+    def shaft_clearance_mm(self, tip_mm_patient: FloatArray, samples: int = 24) -> FloatArray:
+        """Minimum distance from the shaft segments (port -> tip) to the organs, (N,), mm.
+
+        The distance from a segment to a convex body is convex along the segment, so a
+        golden-section search is exact up to tolerance; the cavity wall is excluded
+        because the shaft meets it at the port by construction.
+        """
+        tips = np.atleast_2d(tip_mm_patient)
+        best = np.full(tips.shape[0], np.inf)
+        phi = (math.sqrt(5.0) - 1.0) / 2.0
+        for organ in self.organs:
+            lo = np.zeros(tips.shape[0])
+            hi = np.ones(tips.shape[0])
+
+            def dist(t: FloatArray, o: Ellipsoid = organ) -> FloatArray:
+                pts = self.port_mm + t[:, None] * (tips - self.port_mm)
+                d = o.surface_distance_mm(pts)
+                return np.asarray(np.where(o.forbidden_value(pts) >= 0.0, d, -d))
+
+            for _ in range(samples):
+                a = hi - phi * (hi - lo)
+                b = lo + phi * (hi - lo)
+                fa, fb = dist(a), dist(b)
+                hi = np.where(fa < fb, b, hi)
+                lo = np.where(fa < fb, lo, a)
+            best = np.minimum(best, np.minimum(dist(0.5 * (lo + hi)), dist(np.ones_like(lo))))
+        return best
+
+    def export(self) -> dict[str, object]:
+        """A plain-data description that any tool can check a path against."""
+        return {
+            "name": self.name,
+            "description": self.spec.description,
+            "frame": "patient, mm, z up",
+            "port_mm": list(self.setup.port_mm_patient),
+            "base_mm": list(self.setup.base_mm_patient),
+            "base_yaw_deg": self.setup.base_yaw_deg,
+            "primitives": [
+                {
+                    "type": "ellipsoid",
+                    "name": p.name,
+                    "kind": p.kind,
+                    "center_mm": list(p.center_mm),
+                    "radii_mm": list(p.radii_mm),
+                    "forbidden": p.forbidden,
+                }
+                for p in self.spec.primitives
+            ],
+            "free_space": "inside every primitive whose outside is forbidden, outside every "
+            "primitive whose inside is forbidden, and below the port (z < port z)",
+            "default_start_mm": list(self.spec.default_start_mm),
+            "default_goal_mm": list(self.spec.default_goal_mm),
+        }
+
+
+BUILTIN_SCENES = ("bladder", "cholecystectomy")
+
+
+class SceneError(ValueError):
+    """A scene could not be loaded; the message names the scene or file and the cause."""
+
+
+def load_builtin_scene(name: str) -> AnalyticScene:
+    """One of the paper's scenes from ``planning/data/scenes.toml``."""
+    data = tomllib.loads(resources.files("planning").joinpath("data/scenes.toml").read_text())
+    if name not in data:
+        raise SceneError(f"unknown scene {name!r}; known: {', '.join(sorted(data))}")
+    return AnalyticScene(SceneSpec.model_validate({"name": name, **data[name]}))
+
+
+def load_scene_file(path: str | Path) -> AnalyticScene:
+    """A scene TOML file with the same schema as the built-in scenes."""
+    p = Path(path)
+    data = tomllib.loads(p.read_text())
+    return AnalyticScene(SceneSpec.model_validate({"name": p.stem, **data}))
