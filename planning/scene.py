@@ -151,34 +151,119 @@ class Ellipsoid:
             out = np.where(hit, t, np.inf)
         return np.asarray(out)
 
-    def surface_distance_mm(self, x_mm: FloatArray, iterations: int = 60) -> FloatArray:
+    @property
+    def is_sphere(self) -> bool:
+        """All three radii equal."""
+        return bool(np.ptp(self.radii_mm) == 0.0)
+
+    def surface_distance_mm(self, x_mm: FloatArray, iterations: int = 20) -> FloatArray:
         """Unsigned Euclidean distance from points (N, 3) to the ellipsoid surface, mm.
 
-        Eberly's robust method ("Distance from a point to an ellipse, an ellipsoid, or a
-        hyperellipsoid", 2013): the closest point solves a monotone scalar equation in the
-        Lagrange parameter, found by bisection to machine precision.
+        Spheres: ``| |x - c| - r |``. Ellipsoids: Eberly's formulation ("Distance from a
+        point to an ellipse, an ellipsoid, or a hyperellipsoid", 2013): the closest point
+        solves ``F(s) = sum((r_i z_i / (s + r_i))^2) - 1 = 0``, ``F`` convex and
+        decreasing; safeguarded Newton inside the bisection bracket converges
+        quadratically.
         """
-        y = np.abs(np.atleast_2d(x_mm) - self.center_mm)
+        x = np.atleast_2d(x_mm)
+        if self.is_sphere:
+            return np.asarray(np.abs(np.linalg.norm(x - self.center_mm, axis=1) - self.radii_mm[0]))
+        y = np.abs(x - self.center_mm)
         order = np.argsort(-self.radii_mm)
         e = self.radii_mm[order]
         y = y[:, order]
         z = y / e
         g = np.einsum("ni,ni->n", z, z) - 1.0
-        r = (e[0] / e) ** 2
-        # Bisection on s for sum((r_i z_i / (s + r_i))^2) - 1 = 0.
-        s0 = z[:, -1] - 1.0
-        s1 = np.where(g < 0.0, 0.0, np.linalg.norm(r * z, axis=1) - 1.0)
-        s0 = np.where(g < 0.0, s0, 0.0)
+        r = (e / e[-1]) ** 2
+        rz = r * z
+        lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
+        hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
+        s = hi.copy()
         for _ in range(iterations):
-            s = 0.5 * (s0 + s1)
-            ratio = r * z / (s[:, None] + r)
-            gs = np.einsum("ni,ni->n", ratio, ratio) - 1.0
-            s0 = np.where(gs > 0.0, s, s0)
-            s1 = np.where(gs > 0.0, s1, s)
-        s = 0.5 * (s0 + s1)
-        x = r * y / (s[:, None] + r)
-        dist = np.linalg.norm(x - y, axis=1)
+            ratio = rz / (s[:, None] + r)
+            f = np.einsum("ni,ni->n", ratio, ratio) - 1.0
+            df = -2.0 * np.einsum("ni,ni->n", ratio, ratio / (s[:, None] + r))
+            lo = np.where(f > 0.0, s, lo)
+            hi = np.where(f > 0.0, hi, s)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                newton = s - f / df
+            inside = (newton > lo) & (newton < hi) & np.isfinite(newton)
+            s_next = np.where(inside, newton, 0.5 * (lo + hi))
+            done = bool(np.all(np.abs(s_next - s) <= 1e-12 * (1.0 + np.abs(s))))
+            s = s_next
+            if done:
+                break
+        closest = r * y / (s[:, None] + r)
+        dist = np.linalg.norm(closest - y, axis=1)
         return np.asarray(np.where(np.abs(g) < 1e-15, 0.0, dist))
+
+    def signed_distance_mm(self, x_mm: FloatArray) -> FloatArray:
+        """Distance to the surface, positive on the free side, (N,), mm."""
+        d = self.surface_distance_mm(x_mm)
+        return np.asarray(np.where(self.forbidden_value(x_mm) >= 0.0, d, -d))
+
+    def segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> FloatArray:
+        """Minimum signed distance over segments a -> b (N, 3) for a forbidden inside.
+
+        Spheres: closed form (closest point of the segment to the centre). Ellipsoids: the
+        distance to a convex body is convex along a segment; 9 samples bracket the
+        minimum, then golden-section search refines it to ~1e-3 of the segment length.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        ab = b - a
+        if self.is_sphere:
+            t = np.clip(
+                np.einsum("ni,ni->n", self.center_mm - a, ab)
+                / np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300),
+                0.0,
+                1.0,
+            )
+            closest = a + t[:, None] * ab
+            return np.asarray(np.linalg.norm(closest - self.center_mm, axis=1) - self.radii_mm[0])
+
+        def dist(t: FloatArray) -> FloatArray:  # t (N, m) -> (N, m), one batched call
+            pts = a[:, None, :] + t[:, :, None] * ab[:, None, :]
+            return self.signed_distance_mm(pts.reshape(-1, 3)).reshape(t.shape)
+
+        n = a.shape[0]
+        grid = np.linspace(0.0, 1.0, 9)
+        vals = dist(np.broadcast_to(grid, (n, 9)))
+        k = np.argmin(vals, axis=1)
+        lo = grid[np.maximum(k - 1, 0)]
+        hi = grid[np.minimum(k + 1, 8)]
+        ratio = (np.sqrt(5.0) - 1.0) / 2.0
+        for _ in range(12):
+            ta = hi - ratio * (hi - lo)
+            tb = lo + ratio * (hi - lo)
+            d = dist(np.column_stack([ta, tb]))
+            closer_a = d[:, 0] < d[:, 1]
+            hi = np.where(closer_a, tb, hi)
+            lo = np.where(closer_a, lo, ta)
+        best = np.minimum(dist(0.5 * (lo + hi)[:, None])[:, 0], vals[np.arange(n), k])
+        return np.asarray(best)
+
+
+    def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
+        """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
+
+        The circumscribed and inscribed spheres bound the distance from below and above,
+        so only segments whose lower bound beats the best upper bound are solved exactly.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        if self.is_sphere:
+            d = self.segment_distance_mm(a, b)
+            i = int(np.argmin(d))
+            return float(d[i]), i
+        outer = Ellipsoid(self.name, self.kind, self.center_mm,
+                          np.full(3, self.radii_mm.max()), self.forbidden)
+        inner = Ellipsoid(self.name, self.kind, self.center_mm,
+                          np.full(3, self.radii_mm.min()), self.forbidden)
+        lower = outer.segment_distance_mm(a, b)
+        upper = inner.segment_distance_mm(a, b)
+        cand = np.flatnonzero(lower <= upper.min())
+        d = self.segment_distance_mm(a[cand], b[cand])
+        j = int(np.argmin(d))
+        return float(d[j]), int(cand[j])
 
 
 class AnalyticScene:
@@ -246,43 +331,45 @@ class AnalyticScene:
         return np.min(np.stack([p.forbidden_value(x_mm) for p in self.primitives]), axis=0)
 
     def tip_clearance_mm(self, x_mm: FloatArray) -> dict[str, FloatArray]:
-        """Distance from points (N, 3) to each primitive's surface, mm, signed.
+        """Signed distance from points (N, 3) to each primitive's surface, mm.
 
         Positive in free space, negative inside the forbidden side; keyed by name.
         """
-        out: dict[str, FloatArray] = {}
-        for p in self.primitives:
-            d = p.surface_distance_mm(x_mm)
-            out[p.name] = np.where(p.forbidden_value(x_mm) >= 0.0, d, -d)
-        return out
+        return {p.name: p.signed_distance_mm(x_mm) for p in self.primitives}
 
-    def shaft_clearance_mm(self, tip_mm_patient: FloatArray, samples: int = 24) -> FloatArray:
-        """Minimum distance from the shaft segments (port -> tip) to the organs, (N,), mm.
+    def shaft_clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, FloatArray]:
+        """Minimum signed distance from each shaft segment (port -> tip) to each organ, mm.
 
-        The distance from a segment to a convex body is convex along the segment, so a
-        golden-section search is exact up to tolerance; the cavity wall is excluded
-        because the shaft meets it at the port by construction.
+        Returns ``{organ name: (N,)}``; the tip end is included. The cavity wall is
+        excluded: the shaft meets it at the port by construction.
         """
         tips = np.atleast_2d(tip_mm_patient)
-        best = np.full(tips.shape[0], np.inf)
-        phi = (math.sqrt(5.0) - 1.0) / 2.0
-        for organ in self.organs:
-            lo = np.zeros(tips.shape[0])
-            hi = np.ones(tips.shape[0])
+        port = np.broadcast_to(self.port_mm, tips.shape)
+        return {o.name: o.segment_distance_mm(port, tips) for o in self.organs}
 
-            def dist(t: FloatArray, o: Ellipsoid = organ) -> FloatArray:
-                pts = self.port_mm + t[:, None] * (tips - self.port_mm)
-                d = o.surface_distance_mm(pts)
-                return np.asarray(np.where(o.forbidden_value(pts) >= 0.0, d, -d))
+    def clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, FloatArray]:
+        """Euclidean clearance per primitive for tips (N, 3), signed, mm, per sample.
 
-            for _ in range(samples):
-                a = hi - phi * (hi - lo)
-                b = lo + phi * (hi - lo)
-                fa, fb = dist(a), dist(b)
-                hi = np.where(fa < fb, b, hi)
-                lo = np.where(fa < fb, lo, a)
-            best = np.minimum(best, np.minimum(dist(0.5 * (lo + hi)), dist(np.ones_like(lo))))
-        return best
+        Organs: the minimum over the whole shaft segment including the tip. Cavity wall:
+        the tip's distance.
+        """
+        out = self.tip_clearance_mm(tip_mm_patient)
+        out.update(self.shaft_clearance_mm(tip_mm_patient))
+        return out
+
+    def min_clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, tuple[float, int]]:
+        """Minimum of :meth:`clearance_mm` over the samples, and where, per primitive."""
+        tips = np.atleast_2d(tip_mm_patient)
+        out: dict[str, tuple[float, int]] = {}
+        for p in self.primitives:
+            if p.forbidden == "inside":
+                port = np.broadcast_to(self.port_mm, tips.shape)
+                out[p.name] = p.min_segment_distance_mm(port, tips)
+            else:
+                d = p.signed_distance_mm(tips)
+                i = int(np.argmin(d))
+                out[p.name] = (float(d[i]), i)
+        return out
 
     def export(self) -> dict[str, object]:
         """A plain-data description that any tool can check a path against."""

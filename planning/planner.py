@@ -1,0 +1,612 @@
+"""The paper's planners: joint-space Riemannian roadmap and the position-space baseline.
+
+Joint space (paper Sec. "Joint Space Path Planning", "Proposed edge cost function"):
+
+* metric ``G(q) = G_q(q) + G_obs(q)``, ``G_q = I + grad f grad f^T + grad g grad g^T``
+  (Eq. metric), ``G_obs = sigma_q / ||q - q_a|| I``;
+* edge cost (Eq. edge) at the midpoint ``qbar``:
+  ``c = sqrt(dq^T G(qbar) dq) [1 + sigma_q / ||qbar - q_a(qbar)||]``;
+* ``|V_q|`` valid samples joined by their 3-D Delaunay graph; every edge is checked densely
+  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); the exact
+  endpoints join the roadmap through the vertices of their enclosing Delaunay tetrahedron
+  and their nearest nodes; a cubic spline through the node sequence, checked densely and
+  repaired by densifying the knots along the (valid) polyline where it cuts a corner.
+
+Position space (Eq. cost_x): samples in the free, reachable cavity, 3-D Delaunay, cost
+``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, cubic spline in x, then ``K^-1``
+along the path. Build (expensive, cacheable per scene) and query (cheap) are separate, as in
+OMPL's ``clear()`` / ``clearQuery()``.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.interpolate import CubicSpline
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import Delaunay, cKDTree
+
+from planning import cspace
+from planning.kinematics import SaroaKinematics
+from planning.scene import AnalyticScene
+from planning.validity import (
+    INVALID_REASONS,
+    Invalid,
+    config_codes,
+    inflated_scene,
+    tip_codes,
+)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int_]
+
+
+class PlanStatus(enum.Enum):
+    """Outcome of a plan request (cf. OMPL's ``PlannerStatus``)."""
+
+    SUCCESS = "success"
+    INVALID_INPUT = "invalid_input"
+    START_INVALID = "start_invalid"
+    GOAL_INVALID = "goal_invalid"
+    START_UNREACHABLE = "start_unreachable"
+    GOAL_UNREACHABLE = "goal_unreachable"
+    NO_PATH = "no_path"
+    SPLINE_REPAIR_FAILED = "spline_repair_failed"
+    CLEARANCE_TOO_LOW = "clearance_too_low"
+
+
+class PlannerParams(BaseModel):
+    """Planner settings; defaults are the paper's (Sec. "Experimental results")."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    n_samples: int = Field(1000, ge=20, le=20000, description="|V_q| and |V_x|")
+    n_boundary: int = Field(5000, ge=200, le=100000, description="|V_a|")
+    sigma_x_mm: float = Field(5.0, gt=0, description="position-space barrier width")
+    margin_mm: float = Field(
+        3.0, ge=0, description="organs grown / cavity shrunk by this for validity tests"
+    )
+    min_clearance_mm: float = Field(
+        2.5, ge=0, description="exact tip and shaft clearance the final path must keep"
+    )
+    edge_step_rad: float = Field(np.radians(0.5), gt=0, description="edge check resolution")
+    edge_step_mm: float = Field(2.0, gt=0, description="position-space edge check step")
+    path_step_rad: float = Field(np.radians(0.25), gt=0, description="spline check step")
+    connect_k: int = Field(12, ge=1, le=64, description="nearest nodes tried per endpoint")
+    repair_passes: int = Field(8, ge=0, le=20)
+    barrier_includes_limits: bool = Field(
+        True, description="the joint-limit faces count as forbidden boundary in q_a"
+    )
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A plan: status, reason and (on success) the dense path.
+
+    ``q_rad`` (M, 5) all five joints, ``tip_mm`` (M, 3) and ``wrist_mm`` (M, 3) in the
+    patient frame, ``nodes_q_rad`` (K, 3) the Dijkstra nodes with the exact endpoints,
+    ``knots_q_rad`` (J, 3) the spline knots after repair.
+    """
+
+    status: PlanStatus
+    reason: str
+    planner: str
+    q_rad: FloatArray = field(default_factory=lambda: np.zeros((0, 5)))
+    tip_mm: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    wrist_mm: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    nodes_q_rad: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    knots_q_rad: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    repairs: int = 0
+    cost: float = float("nan")
+
+    @property
+    def ok(self) -> bool:
+        """True on success."""
+        return self.status == PlanStatus.SUCCESS
+
+
+@dataclass(frozen=True)
+class Roadmap:
+    """A built roadmap: ``nodes`` (n, d), undirected ``edges`` (E, 2) with ``costs`` (E,)."""
+
+    nodes: FloatArray
+    edges: IntArray
+    costs: FloatArray
+    delaunay: Delaunay
+    tree: cKDTree
+    stats: dict[str, float]
+
+
+def _segment_samples(a: FloatArray, b: FloatArray, step: float) -> tuple[FloatArray, IntArray]:
+    """Points along segments a->b (E, d) at spacing <= step (inf-norm); owner index per point."""
+    n = np.maximum(np.ceil(np.max(np.abs(b - a), axis=1) / step).astype(np.int_), 1)
+    owner = np.repeat(np.arange(a.shape[0]), n + 1)
+    starts = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
+    local = np.arange(owner.size) - starts[owner]
+    t = local / n[owner]
+    pts = a[owner] + t[:, None] * (b[owner] - a[owner])
+    return pts, owner
+
+
+def _delaunay_edges(tri: Delaunay) -> IntArray:
+    s = tri.simplices
+    pairs = [s[:, [i, j]] for i in range(s.shape[1]) for j in range(i + 1, s.shape[1])]
+    e = np.concatenate(pairs)
+    e.sort(axis=1)
+    return np.unique(e, axis=0)
+
+
+def _graph_path(
+    n_nodes: int, edges: IntArray, costs: FloatArray, src: int, dst: int
+) -> tuple[list[int], float]:
+    g = coo_matrix(
+        (np.concatenate([costs, costs]), (np.concatenate([edges[:, 0], edges[:, 1]]),
+         np.concatenate([edges[:, 1], edges[:, 0]]))),
+        shape=(n_nodes, n_nodes),
+    ).tocsr()
+    dist, pred = dijkstra(g, directed=True, indices=src, return_predecessors=True)
+    if not np.isfinite(dist[dst]):
+        return [], float("inf")
+    path = [dst]
+    while path[-1] != src:
+        path.append(int(pred[path[-1]]))
+    return path[::-1], float(dist[dst])
+
+
+def _spline(knots: FloatArray) -> tuple[CubicSpline, float]:
+    chord = np.linalg.norm(np.diff(knots, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(chord)])
+    return CubicSpline(s, knots, bc_type="natural"), float(s[-1])
+
+
+def spline_with_repair(
+    polyline: FloatArray,
+    validate: Callable[[FloatArray], IntArray],
+    step: float,
+    passes: int,
+) -> tuple[FloatArray, FloatArray, int, str]:
+    """Cubic spline through a valid polyline, densified where it breaks a constraint.
+
+    ``polyline`` (K, d): knots whose straight segments are known valid. The spline is
+    sampled at spacing ``<= step`` (in the knot space's units, inf-norm) and checked with
+    ``validate``; the knot segments around an invalid sample get their midpoint added,
+    which pulls the spline toward the polyline. Returns ``(samples (M, d), knots, passes
+    used, reason)``; ``reason`` is empty on success.
+    """
+    knots = np.asarray(polyline, dtype=np.float64)
+    # Drop duplicate knots (zero-length segments break the chord parametrisation).
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9])
+    knots = knots[keep]
+    if knots.shape[0] < 2:
+        return knots, knots, 0, "path has a single point"
+    for attempt in range(passes + 1):
+        if knots.shape[0] == 2:
+            chord = float(np.linalg.norm(knots[1] - knots[0]))
+            n = max(int(np.ceil(np.max(np.abs(knots[1] - knots[0])) / step)), 2)
+            t = np.linspace(0.0, 1.0, n + 1)
+            samples = knots[0] + t[:, None] * (knots[1] - knots[0])
+            codes = validate(samples)
+            bad = np.flatnonzero(codes)
+            if bad.size == 0:
+                return samples, knots, attempt, ""
+            del chord
+            return samples, knots, attempt, _reason(codes[bad[0]], bad[0] / n)
+        spl, total = _spline(knots)
+        span = np.max(np.abs(np.diff(knots, axis=0)), axis=1).sum()
+        n = max(int(np.ceil(span / step)) * 2, 16)
+        s = np.linspace(0.0, total, n + 1)
+        samples = spl(s)
+        codes = validate(samples)
+        bad = np.flatnonzero(codes)
+        if bad.size == 0:
+            return samples, knots, attempt, ""
+        if attempt == passes:
+            return samples, knots, attempt, _reason(codes[bad[0]], s[bad[0]] / total)
+        knot_s = spl.x
+        seg = np.unique(np.clip(np.searchsorted(knot_s, s[bad]) - 1, 0, len(knot_s) - 2))
+        segs = np.unique(np.concatenate([seg - 1, seg, seg + 1]))
+        segs = segs[(segs >= 0) & (segs < len(knot_s) - 1)]
+        mids = 0.5 * (knots[segs] + knots[segs + 1])
+        knots = np.insert(knots, segs + 1, mids, axis=0)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _reason(code: int, frac: float) -> str:
+    return f"path breaks {INVALID_REASONS[Invalid(int(code))]} at {100.0 * frac:.0f}% of its length"
+
+
+class JointSpacePlanner:
+    """The paper's Riemannian joint-space planner for one scene and set-up."""
+
+    name = "joint"
+
+    def __init__(
+        self, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+    ) -> None:
+        self.kin = kin
+        self.scene = scene
+        self.params = params or PlannerParams()
+        self.check_scene = inflated_scene(scene, self.params.margin_mm)
+        self._roadmap: Roadmap | None = None
+        self.boundary: cspace.BoundaryMesh | None = None
+        self.sigma_q_rad = float("nan")
+        self._qa: cspace.KDTreeNearest | None = None
+
+    # ---------------------------------------------------------------- build
+    def valid(self, q_rad: FloatArray) -> IntArray:
+        """:class:`Invalid` codes for configurations (N, 3)."""
+        return config_codes(self.kin, self.check_scene, q_rad)
+
+    def obstacle_distance_rad(self, q_rad: FloatArray) -> FloatArray:
+        """``||q - q_a(q)||`` (N,), rad, with the joint-limit faces if configured."""
+        assert self._qa is not None
+        q = np.atleast_2d(q_rad)
+        d = self._qa.query(q).distance_rad
+        if self.params.barrier_includes_limits:
+            lo, hi = self.kin.q_min_rad[:3], self.kin.q_max_rad[:3]
+            d = np.minimum(d, np.min(np.minimum(q - lo, hi - q), axis=1))
+        return np.maximum(d, 1e-9)
+
+    def edge_cost(self, qa: FloatArray, qb: FloatArray) -> FloatArray:
+        """Paper Eq. edge for edges (E, 3) -> (E,)."""
+        mid = 0.5 * (qa + qb)
+        dq = qb - qa
+        d = self.obstacle_distance_rad(mid)
+        g = self.kin.metric_q(mid) + (self.sigma_q_rad / d)[:, None, None] * np.eye(3)
+        length = np.sqrt(np.einsum("ni,nij,nj->n", dq, g, dq))
+        return np.asarray(length * (1.0 + self.sigma_q_rad / d))
+
+    def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+        pts, owner = _segment_samples(a, b, self.params.edge_step_rad)
+        bad = self.valid(pts) != 0
+        out = np.ones(a.shape[0], dtype=bool)
+        out[np.unique(owner[bad])] = False
+        return out
+
+    def _sample_box(self) -> tuple[FloatArray, FloatArray]:
+        """Bounding box of valid q1..q3 from the mapped free space, clipped to the limits."""
+        rng = np.random.default_rng(self.params.seed + 7)
+        e = cspace.hemisphere_directions(4000)
+        r = self.check_scene.radial_distance_mm(e)
+        depth = rng.uniform(0.0, 1.0, e.shape[0]) * np.minimum(r, self.kin.forceps_mm)
+        res = self.kin.ik(self.scene.port_mm + depth[:, None] * e)
+        q = res.q5d_rad[res.ok, :3]
+        if q.shape[0] == 0:
+            return self.kin.q_min_rad[:3], self.kin.q_max_rad[:3]
+        pad = np.radians(2.0)
+        lo = np.maximum(q.min(axis=0) - pad, self.kin.q_min_rad[:3])
+        hi = np.minimum(q.max(axis=0) + pad, self.kin.q_max_rad[:3])
+        return lo, hi
+
+    def build(self) -> Roadmap:
+        """Map dQ_a, calibrate sigma_q, sample V_q, join by Delaunay, cost every edge."""
+        p = self.params
+        self.boundary = cspace.map_boundary(self.scene, self.kin, p.n_boundary)
+        self.sigma_q_rad = cspace.sigma_q_from_sigma_x(
+            self.scene, self.kin, self.boundary, p.sigma_x_mm
+        )
+        self._qa = cspace.KDTreeNearest(self.boundary.q_rad)
+        rng = np.random.default_rng(p.seed)
+        lo, hi = self._sample_box()
+        found: list[FloatArray] = []
+        count, tries = 0, 0
+        while count < p.n_samples and tries < 200:
+            cand = rng.uniform(lo, hi, size=(4 * p.n_samples, 3))
+            ok = cand[self.valid(cand) == 0]
+            found.append(ok)
+            count += ok.shape[0]
+            tries += 1
+        nodes = np.concatenate(found)[: p.n_samples]
+        if nodes.shape[0] < 4:
+            raise ValueError(f"scene {self.scene.name}: fewer than 4 valid configurations")
+        tri = Delaunay(nodes)
+        edges = _delaunay_edges(tri)
+        valid = self._edges_valid(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        cut = float(np.mean(~valid))
+        edges = edges[valid]
+        costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        self._roadmap = Roadmap(
+            nodes,
+            edges,
+            costs,
+            tri,
+            cKDTree(nodes),
+            {
+                "nodes": float(nodes.shape[0]),
+                "edges": float(edges.shape[0]),
+                "edges_cut_fraction": cut,
+                "sigma_q_deg": float(np.degrees(self.sigma_q_rad)),
+                "boundary_vertices": float(self.boundary.q_rad.shape[0]),
+            },
+        )
+        return self._roadmap
+
+    @property
+    def roadmap(self) -> Roadmap:
+        """The built roadmap (built on first use)."""
+        return self._roadmap if self._roadmap is not None else self.build()
+
+    # ---------------------------------------------------------------- query
+    def _connect(self, rm: Roadmap, q: FloatArray) -> tuple[IntArray, FloatArray]:
+        simplex = int(rm.delaunay.find_simplex(q[None])[0])
+        cand = set() if simplex < 0 else {int(v) for v in rm.delaunay.simplices[simplex]}
+        k = min(self.params.connect_k, rm.nodes.shape[0])
+        _, nn = rm.tree.query(q, k=k)
+        cand.update(int(v) for v in np.atleast_1d(nn))
+        idx = np.asarray(sorted(cand), dtype=np.int_)
+        a = np.broadcast_to(q, (idx.size, 3))
+        ok = self._edges_valid(a, rm.nodes[idx])
+        idx = idx[ok]
+        return idx, self.edge_cost(np.broadcast_to(q, (idx.size, 3)), rm.nodes[idx])
+
+    def plan_joints(self, q_start_rad: FloatArray, q_goal_rad: FloatArray) -> PlanResult:
+        """Plan between two configurations ``(q1, q2, q3)`` (3,) rad."""
+        qs = np.asarray(q_start_rad, dtype=np.float64).reshape(3)
+        qt = np.asarray(q_goal_rad, dtype=np.float64).reshape(3)
+        for q, status, label in (
+            (qs, PlanStatus.START_INVALID, "start"),
+            (qt, PlanStatus.GOAL_INVALID, "goal"),
+        ):
+            if not np.all(np.isfinite(q)):
+                return PlanResult(PlanStatus.INVALID_INPUT, f"{label} has NaN/inf", self.name)
+            code = int(self.valid(q[None])[0])
+            if code:
+                return PlanResult(
+                    status, f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
+                    self.name,
+                )
+        rm = self.roadmap
+        n = rm.nodes.shape[0]
+        s_idx, s_cost = self._connect(rm, qs)
+        t_idx, t_cost = self._connect(rm, qt)
+        edges = [rm.edges, np.column_stack([np.full(s_idx.size, n), s_idx]),
+                 np.column_stack([np.full(t_idx.size, n + 1), t_idx])]
+        costs = [rm.costs, s_cost, t_cost]
+        if self._edges_valid(qs[None], qt[None])[0]:
+            edges.append(np.array([[n, n + 1]]))
+            costs.append(self.edge_cost(qs[None], qt[None]))
+        all_nodes = np.vstack([rm.nodes, qs, qt])
+        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
+        if not path:
+            return PlanResult(
+                PlanStatus.NO_PATH,
+                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
+                self.name,
+            )
+        poly = all_nodes[path]
+        samples, knots, passes, why = spline_with_repair(
+            poly, self.valid, self.params.path_step_rad, self.params.repair_passes
+        )
+        if why:
+            return PlanResult(PlanStatus.SPLINE_REPAIR_FAILED, why, self.name, nodes_q_rad=poly)
+        return self._finish(samples, poly, knots, passes, cost)
+
+    def _finish(
+        self, q3: FloatArray, poly: FloatArray, knots: FloatArray, passes: int, cost: float
+    ) -> PlanResult:
+        q5d = self.kin.full_config(q3)
+        tip, wrist, _ = self.kin.forward5(q5d)
+        return _verify_clearance(
+            self.scene, self.params, self.name, q5d, tip, wrist, poly, knots, passes, cost
+        )
+
+    def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
+        """Plan between two tip positions (3,) mm in the patient frame."""
+        ends = []
+        for x, status in (
+            (tip_start_mm, PlanStatus.START_UNREACHABLE),
+            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
+        ):
+            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
+            if isinstance(pre, PlanResult):
+                return pre
+            ends.append(pre)
+        return self.plan_joints(ends[0], ends[1])
+
+
+def _endpoint_check(
+    kin: SaroaKinematics,
+    check_scene: AnalyticScene,
+    x: FloatArray,
+    unreachable: PlanStatus,
+    planner: str,
+) -> FloatArray | PlanResult:
+    label = "start" if unreachable == PlanStatus.START_UNREACHABLE else "goal"
+    xv = np.asarray(x, dtype=np.float64).reshape(-1)
+    if xv.shape != (3,) or not np.all(np.isfinite(xv)):
+        return PlanResult(PlanStatus.INVALID_INPUT, f"{label} must be 3 finite numbers", planner)
+    code = int(tip_codes(kin, check_scene, xv[None])[0])
+    where = f"{label} ({xv[0]:.1f}, {xv[1]:.1f}, {xv[2]:.1f}) mm"
+    if code in (Invalid.COLLISION, Invalid.ABOVE_PORT, Invalid.INSERTION):
+        status = PlanStatus.START_INVALID if label == "start" else PlanStatus.GOAL_INVALID
+        return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
+    if code:
+        res = kin.ik(xv[None])
+        detail = kin.limit_violation(res.q5d_rad[0]) if code == Invalid.JOINT_LIMIT else ""
+        msg = f"{where}: {INVALID_REASONS[Invalid(code)]}" + (f" ({detail})" if detail else "")
+        return PlanResult(unreachable, msg, planner)
+    return np.asarray(kin.ik(xv[None]).q5d_rad[0, :3])
+
+
+def _verify_clearance(
+    scene: AnalyticScene,
+    params: PlannerParams,
+    planner: str,
+    q5d: FloatArray,
+    tip: FloatArray,
+    wrist: FloatArray,
+    poly: FloatArray,
+    knots: FloatArray,
+    passes: int,
+    cost: float,
+) -> PlanResult:
+    clear = scene.min_clearance_mm(tip)
+    worst_name = min(clear, key=lambda k: clear[k][0])
+    worst, i = clear[worst_name]
+    if worst < params.min_clearance_mm:
+        return PlanResult(
+            PlanStatus.CLEARANCE_TOO_LOW,
+            f"clearance to {worst_name} {worst:.2f} mm < {params.min_clearance_mm:.2f} mm "
+            f"at {100.0 * i / max(len(tip) - 1, 1):.0f}% of the path",
+            planner,
+            nodes_q_rad=poly,
+        )
+    return PlanResult(
+        PlanStatus.SUCCESS, f"path found ({passes} spline repair passes)", planner,
+        q5d, tip, wrist, poly, knots, passes, cost,
+    )
+
+
+class PositionSpacePlanner:
+    """The paper's baseline: a roadmap in the free cavity, then ``K^-1`` along the path."""
+
+    name = "position"
+
+    def __init__(
+        self, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+    ) -> None:
+        self.kin = kin
+        self.scene = scene
+        self.params = params or PlannerParams()
+        self.check_scene = inflated_scene(scene, self.params.margin_mm)
+        self._roadmap: Roadmap | None = None
+        self._xa: cKDTree | None = None
+
+    def valid(self, x_mm: FloatArray) -> IntArray:
+        """:class:`Invalid` codes for tip points (N, 3): free, inserted and reachable."""
+        return tip_codes(self.kin, self.check_scene, x_mm)
+
+    def edge_cost(self, xa: FloatArray, xb: FloatArray) -> FloatArray:
+        """Paper Eq. cost_x for edges (E, 3) -> (E,)."""
+        assert self._xa is not None
+        mid = 0.5 * (xa + xb)
+        d, _ = self._xa.query(mid)
+        return np.asarray(
+            np.linalg.norm(xb - xa, axis=1) * (1.0 + self.params.sigma_x_mm / np.maximum(d, 1e-9))
+        )
+
+    def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+        pts, owner = _segment_samples(a, b, self.params.edge_step_mm)
+        bad = self.valid(pts) != 0
+        out = np.ones(a.shape[0], dtype=bool)
+        out[np.unique(owner[bad])] = False
+        return out
+
+    def build(self) -> Roadmap:
+        """Sample the free reachable cavity, Delaunay-join, cost every edge (Eq. cost_x)."""
+        p = self.params
+        e = cspace.hemisphere_directions(p.n_boundary)
+        r = self.scene.radial_distance_mm(e)
+        boundary = self.scene.port_mm + r[:, None] * e
+        self._xa = cKDTree(boundary[np.isfinite(r)])
+        rng = np.random.default_rng(p.seed)
+        lo = self.scene.port_mm - np.array([1.0, 1.0, 0.0]) * self.kin.forceps_mm
+        hi = self.scene.port_mm + np.array([1.0, 1.0, 0.0]) * self.kin.forceps_mm
+        lo[2] = self.scene.port_mm[2] - float(np.nanmax(np.where(np.isfinite(r), r, 0.0)))
+        # Tighten the box to the cavity's extent along each axis.
+        finite = boundary[np.isfinite(r)]
+        lo = np.maximum(lo, finite.min(axis=0))
+        hi = np.minimum(hi, finite.max(axis=0))
+        hi[2] = self.scene.port_mm[2]
+        found: list[FloatArray] = []
+        count, tries = 0, 0
+        while count < p.n_samples and tries < 200:
+            cand = rng.uniform(lo, hi, size=(8 * p.n_samples, 3))
+            ok = cand[self.valid(cand) == 0]
+            found.append(ok)
+            count += ok.shape[0]
+            tries += 1
+        nodes = np.concatenate(found)[: p.n_samples]
+        tri = Delaunay(nodes)
+        edges = _delaunay_edges(tri)
+        valid = self._edges_valid(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        cut = float(np.mean(~valid))
+        edges = edges[valid]
+        costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        self._roadmap = Roadmap(
+            nodes, edges, costs, tri, cKDTree(nodes),
+            {"nodes": float(nodes.shape[0]), "edges": float(edges.shape[0]),
+             "edges_cut_fraction": cut},
+        )
+        return self._roadmap
+
+    @property
+    def roadmap(self) -> Roadmap:
+        """The built roadmap (built on first use)."""
+        return self._roadmap if self._roadmap is not None else self.build()
+
+    def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
+        simplex = int(rm.delaunay.find_simplex(x[None])[0])
+        cand = set() if simplex < 0 else {int(v) for v in rm.delaunay.simplices[simplex]}
+        _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
+        cand.update(int(v) for v in np.atleast_1d(nn))
+        idx = np.asarray(sorted(cand), dtype=np.int_)
+        ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
+        idx = idx[ok]
+        return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
+
+    def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
+        """Plan between two tip positions (3,) mm in the patient frame."""
+        ends = []
+        for x, status in (
+            (tip_start_mm, PlanStatus.START_UNREACHABLE),
+            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
+        ):
+            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
+            if isinstance(pre, PlanResult):
+                return pre
+            ends.append(np.asarray(x, dtype=np.float64).reshape(3))
+        xs, xt = ends
+        rm = self.roadmap
+        n = rm.nodes.shape[0]
+        s_idx, s_cost = self._connect(rm, xs)
+        t_idx, t_cost = self._connect(rm, xt)
+        edges = [rm.edges, np.column_stack([np.full(s_idx.size, n), s_idx]),
+                 np.column_stack([np.full(t_idx.size, n + 1), t_idx])]
+        costs = [rm.costs, s_cost, t_cost]
+        if self._edges_valid(xs[None], xt[None])[0]:
+            edges.append(np.array([[n, n + 1]]))
+            costs.append(self.edge_cost(xs[None], xt[None]))
+        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
+        if not path:
+            return PlanResult(
+                PlanStatus.NO_PATH,
+                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
+                self.name,
+            )
+        poly_x = np.vstack([rm.nodes, xs, xt])[path]
+        step_mm = self.kin.forceps_mm * self.params.path_step_rad
+        samples, knots, passes, why = spline_with_repair(
+            poly_x, self.valid, step_mm, self.params.repair_passes
+        )
+        poly_q = self.kin.ik(poly_x).q5d_rad[:, :3]
+        if why:
+            return PlanResult(PlanStatus.SPLINE_REPAIR_FAILED, why, self.name, nodes_q_rad=poly_q)
+        res = self.kin.ik(samples)
+        q5d = res.q5d_rad
+        tip, wrist, _ = self.kin.forward5(q5d)
+        knots_q = self.kin.ik(knots).q5d_rad[:, :3]
+        return _verify_clearance(
+            self.scene, self.params, self.name, q5d, tip, wrist, poly_q, knots_q, passes, cost
+        )
+
+
+Planner = JointSpacePlanner | PositionSpacePlanner
+
+
+def make_planner(
+    kind: str, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+) -> Planner:
+    """``kind`` is ``"joint"`` (the paper's method) or ``"position"`` (its baseline)."""
+    if kind == "joint":
+        return JointSpacePlanner(kin, scene, params)
+    if kind == "position":
+        return PositionSpacePlanner(kin, scene, params)
+    raise ValueError(f"planner must be 'joint' or 'position', got {kind!r}")
