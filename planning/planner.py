@@ -7,10 +7,11 @@ Joint space (paper Sec. "Joint Space Path Planning", "Proposed edge cost functio
 * edge cost (Eq. edge) at the midpoint ``qbar``:
   ``c = sqrt(dq^T G(qbar) dq) [1 + sigma_q / ||qbar - q_a(qbar)||]``;
 * ``|V_q|`` valid samples joined by their 3-D Delaunay graph; every edge is checked densely
-  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); the exact
-  endpoints join the roadmap through the vertices of their enclosing Delaunay tetrahedron
-  and their nearest nodes; a cubic spline through the node sequence, checked densely and
+  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); a cubic
+  spline through the node sequence, checked densely and
   repaired by densifying the knots along the (valid) polyline where it cuts a corner.
+  The exact endpoints join the roadmap through their ``connect_k`` nearest nodes (the
+  vertices of a Delaunay insertion's star are among them in practice), each edge checked.
 
 Position space (Eq. cost_x): samples in the free, reachable cavity, 3-D Delaunay, cost
 ``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, cubic spline in x, then ``K^-1``
@@ -34,12 +35,11 @@ from scipy.spatial import Delaunay, cKDTree
 
 from planning import cspace
 from planning.kinematics import SaroaKinematics
-from planning.scene import AnalyticScene
+from planning.scene import Scene
 from planning.validity import (
     INVALID_REASONS,
     Invalid,
     config_codes,
-    inflated_scene,
     tip_codes,
 )
 
@@ -119,7 +119,6 @@ class Roadmap:
     nodes: FloatArray
     edges: IntArray
     costs: FloatArray
-    delaunay: Delaunay
     tree: cKDTree
     stats: dict[str, float]
 
@@ -228,12 +227,12 @@ class JointSpacePlanner:
     name = "joint"
 
     def __init__(
-        self, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+        self, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
     ) -> None:
         self.kin = kin
         self.scene = scene
         self.params = params or PlannerParams()
-        self.check_scene = inflated_scene(scene, self.params.margin_mm)
+        self.check_scene = scene.inflated(self.params.margin_mm)
         self._roadmap: Roadmap | None = None
         self.boundary: cspace.BoundaryMesh | None = None
         self.sigma_q_rad = float("nan")
@@ -316,7 +315,6 @@ class JointSpacePlanner:
             nodes,
             edges,
             costs,
-            tri,
             cKDTree(nodes),
             {
                 "nodes": float(nodes.shape[0]),
@@ -335,12 +333,8 @@ class JointSpacePlanner:
 
     # ---------------------------------------------------------------- query
     def _connect(self, rm: Roadmap, q: FloatArray) -> tuple[IntArray, FloatArray]:
-        simplex = int(rm.delaunay.find_simplex(q[None])[0])
-        cand = set() if simplex < 0 else {int(v) for v in rm.delaunay.simplices[simplex]}
-        k = min(self.params.connect_k, rm.nodes.shape[0])
-        _, nn = rm.tree.query(q, k=k)
-        cand.update(int(v) for v in np.atleast_1d(nn))
-        idx = np.asarray(sorted(cand), dtype=np.int_)
+        _, nn = rm.tree.query(q, k=min(self.params.connect_k, rm.nodes.shape[0]))
+        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
         a = np.broadcast_to(q, (idx.size, 3))
         ok = self._edges_valid(a, rm.nodes[idx])
         idx = idx[ok]
@@ -413,7 +407,7 @@ class JointSpacePlanner:
 
 def _endpoint_check(
     kin: SaroaKinematics,
-    check_scene: AnalyticScene,
+    check_scene: Scene,
     x: FloatArray,
     unreachable: PlanStatus,
     planner: str,
@@ -436,7 +430,7 @@ def _endpoint_check(
 
 
 def _verify_clearance(
-    scene: AnalyticScene,
+    scene: Scene,
     params: PlannerParams,
     planner: str,
     q5d: FloatArray,
@@ -470,12 +464,12 @@ class PositionSpacePlanner:
     name = "position"
 
     def __init__(
-        self, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+        self, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
     ) -> None:
         self.kin = kin
         self.scene = scene
         self.params = params or PlannerParams()
-        self.check_scene = inflated_scene(scene, self.params.margin_mm)
+        self.check_scene = scene.inflated(self.params.margin_mm)
         self._roadmap: Roadmap | None = None
         self._xa: cKDTree | None = None
 
@@ -531,7 +525,7 @@ class PositionSpacePlanner:
         edges = edges[valid]
         costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
         self._roadmap = Roadmap(
-            nodes, edges, costs, tri, cKDTree(nodes),
+            nodes, edges, costs, cKDTree(nodes),
             {"nodes": float(nodes.shape[0]), "edges": float(edges.shape[0]),
              "edges_cut_fraction": cut},
         )
@@ -543,11 +537,8 @@ class PositionSpacePlanner:
         return self._roadmap if self._roadmap is not None else self.build()
 
     def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
-        simplex = int(rm.delaunay.find_simplex(x[None])[0])
-        cand = set() if simplex < 0 else {int(v) for v in rm.delaunay.simplices[simplex]}
         _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
-        cand.update(int(v) for v in np.atleast_1d(nn))
-        idx = np.asarray(sorted(cand), dtype=np.int_)
+        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
         ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
         idx = idx[ok]
         return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
@@ -602,7 +593,7 @@ Planner = JointSpacePlanner | PositionSpacePlanner
 
 
 def make_planner(
-    kind: str, kin: SaroaKinematics, scene: AnalyticScene, params: PlannerParams | None = None
+    kind: str, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
 ) -> Planner:
     """``kind`` is ``"joint"`` (the paper's method) or ``"position"`` (its baseline)."""
     if kind == "joint":

@@ -68,21 +68,52 @@ class SceneSpec(BaseModel):
     default_goal_mm: tuple[float, float, float]
 
 
-class RadialScene(Protocol):
-    """What the planners and the safety checks need from any scene (analytic or mesh)."""
+class Scene(Protocol):
+    """What planners, metrics and safety checks need from any scene (analytic or mesh).
+
+    All points are (N, 3) mm in the patient frame; clearances are signed (positive in free
+    space) and keyed by surface name.
+    """
 
     name: str
     setup: ArmSetup
 
     @property
-    def port_mm(self) -> FloatArray: ...
+    def port_mm(self) -> FloatArray:
+        """The trocar port, (3,), mm."""
+        ...
+
+    @property
+    def surface_names(self) -> tuple[str, ...]:
+        """Names of the bounding surfaces (cavity wall first, then organs)."""
+        ...
 
     def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
-        """``r`` for unit directions (N, 3) from the port, (N,), mm; ``inf`` if unbounded."""
+        """``r`` along unit directions (N, 3) from the port, (N,), mm."""
         ...
 
     def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
-        """Index of the primitive (or surface patch id) hit first along each ray, (N,)."""
+        """Index into :attr:`surface_names` of the surface each ray hits first, (N,)."""
+        ...
+
+    def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
+        """Exact star-shaped test for tip and shaft, (N,)."""
+        ...
+
+    def inflated(self, margin_mm: float) -> Scene:
+        """The scene with its forbidden regions grown by about ``margin_mm``."""
+        ...
+
+    def clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, FloatArray]:
+        """Per-sample clearance of tip and shaft to each surface (cavity: tip only), mm."""
+        ...
+
+    def min_clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, tuple[float, int]]:
+        """Minimum clearance over the samples and its index, per surface."""
+        ...
+
+    def export(self) -> dict[str, object]:
+        """Plain data describing the scene, for independent checks."""
         ...
 
 
@@ -288,6 +319,23 @@ class AnalyticScene:
     def port_mm(self) -> FloatArray:
         """The trocar port ``p``, (3,), mm, patient frame."""
         return np.asarray(self.setup.port_mm_patient, dtype=np.float64)
+
+    @property
+    def surface_names(self) -> tuple[str, ...]:
+        """Primitive names in order."""
+        return tuple(p.name for p in self.primitives)
+
+    def inflated(self, margin_mm: float) -> AnalyticScene:
+        """Organs grown and the cavity shrunk by ``margin_mm`` per semi-axis.
+
+        For the paper's near-spherical primitives this approximates the ``margin_mm``
+        offset surface; the planners verify final paths with exact Euclidean clearance.
+        """
+        prims = []
+        for p in self.spec.primitives:
+            grow = margin_mm if p.forbidden == "inside" else -margin_mm
+            prims.append(p.model_copy(update={"radii_mm": tuple(float(r + grow) for r in p.radii_mm)}))
+        return AnalyticScene(self.spec.model_copy(update={"primitives": tuple(prims)}))
 
     @property
     def organs(self) -> tuple[Ellipsoid, ...]:

@@ -3,7 +3,7 @@
 A configuration ``q = (q1, q2, q3)`` is valid when all five joints (with ``q4 = f(q)``,
 ``q5 = g(q)``) are inside their limits, the tip is below the port and inserted by at least
 ``min_insertion_mm`` (and less than the forceps length), and tip and shaft are free:
-``depth < r(direction)`` in the scene inflated by the planning margin (the scene is
+``depth < r(direction)`` in the scene inflated by the planning margin (``Scene.inflated``) (the scene is
 star-shaped around the port, so the test is exact for the inflated scene).
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planning.kinematics import IKStatus, SaroaKinematics
-from planning.scene import AnalyticScene, SceneSpec
+from planning.scene import Scene
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -42,24 +42,7 @@ INVALID_REASONS = {
 }
 
 
-def inflated_scene(scene: AnalyticScene, margin_mm: float) -> AnalyticScene:
-    """The scene with organs grown and the cavity shrunk by ``margin_mm`` per semi-axis.
-
-    For the paper's near-spherical primitives this approximates the ``margin_mm`` offset
-    surface; planners verify the final path with exact Euclidean clearance anyway.
-    """
-    prims = []
-    for p in scene.spec.primitives:
-        grow = margin_mm if p.forbidden == "inside" else -margin_mm
-        radii = tuple(float(r + grow) for r in p.radii_mm)
-        prims.append(p.model_copy(update={"radii_mm": radii}))
-    spec = SceneSpec.model_validate(
-        {**scene.spec.model_dump(), "primitives": [p.model_dump() for p in prims]}
-    )
-    return AnalyticScene(spec)
-
-
-def _tip_codes(kin: SaroaKinematics, scene: AnalyticScene, tip_mm: FloatArray) -> IntArray:
+def _tip_codes(kin: SaroaKinematics, scene: Scene, tip_mm: FloatArray) -> IntArray:
     v = tip_mm - kin.port_mm
     depth = np.linalg.norm(v, axis=1)
     code = np.zeros(tip_mm.shape[0], dtype=np.int_)
@@ -71,7 +54,7 @@ def _tip_codes(kin: SaroaKinematics, scene: AnalyticScene, tip_mm: FloatArray) -
     return code
 
 
-def config_codes(kin: SaroaKinematics, scene: AnalyticScene, q_rad: FloatArray) -> IntArray:
+def config_codes(kin: SaroaKinematics, scene: Scene, q_rad: FloatArray) -> IntArray:
     """:class:`Invalid` code per configuration (N, 3) under the pivot constraint, (N,)."""
     q = np.atleast_2d(q_rad)
     q5d = kin.full_config(q)
@@ -81,7 +64,7 @@ def config_codes(kin: SaroaKinematics, scene: AnalyticScene, q_rad: FloatArray) 
     return np.where(code == 0, tip_code, code)
 
 
-def tip_codes(kin: SaroaKinematics, scene: AnalyticScene, tip_mm: FloatArray) -> IntArray:
+def tip_codes(kin: SaroaKinematics, scene: Scene, tip_mm: FloatArray) -> IntArray:
     """:class:`Invalid` code per tip point (N, 3) mm, including reachability, (N,)."""
     x = np.atleast_2d(tip_mm)
     code = _tip_codes(kin, scene, x)
