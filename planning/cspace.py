@@ -36,7 +36,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Delaunay, cKDTree
 
 from planning.kinematics import IKStatus, SaroaKinematics
-from planning.scene import AnalyticScene
+from planning.scene import AnalyticScene, Scene
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -90,7 +90,7 @@ class BoundaryMesh:
 
 
 def map_boundary(
-    scene: AnalyticScene, kin: SaroaKinematics, n_directions: int = 5000
+    scene: Scene, kin: SaroaKinematics, n_directions: int = 5000
 ) -> BoundaryMesh:
     """Map ``dX_a`` into joint space (paper Sec. "Collision region in joint space").
 
@@ -450,7 +450,7 @@ class KDTreeNearest:
 
 
 def sigma_q_from_sigma_x(
-    scene: AnalyticScene, kin: SaroaKinematics, mesh: BoundaryMesh, sigma_x_mm: float
+    scene: Scene, kin: SaroaKinematics, mesh: BoundaryMesh, sigma_x_mm: float
 ) -> float:
     """Paper Sec. "Evaluation": ``sigma_q = mean ||K^-1(x+) - K^-1(x-)||`` over triangles.
 

@@ -461,8 +461,39 @@ def load_builtin_scene(name: str) -> AnalyticScene:
     return AnalyticScene(SceneSpec.model_validate({"name": name, **data[name]}))
 
 
-def load_scene_file(path: str | Path) -> AnalyticScene:
-    """A scene TOML file with the same schema as the built-in scenes."""
-    p = Path(path)
-    data = tomllib.loads(p.read_text())
-    return AnalyticScene(SceneSpec.model_validate({"name": p.stem, **data}))
+MESH_SUFFIXES = (".stl", ".ply", ".obj")
+
+
+def load_scene(name_or_path: str) -> Scene:
+    """A built-in scene name, an analytic scene TOML, a mesh manifest TOML or a mesh file.
+
+    A TOML with ``[[surfaces]]`` tables is a mesh manifest (``planning.scene_mesh``); one
+    with ``[[primitives]]`` is analytic. Raises :class:`SceneError` naming the input.
+    """
+    if name_or_path in BUILTIN_SCENES:
+        return load_builtin_scene(name_or_path)
+    path = Path(name_or_path)
+    if not path.exists():
+        raise SceneError(
+            f"unknown scene {name_or_path!r}: not one of {', '.join(BUILTIN_SCENES)} "
+            "and no such file"
+        )
+    suffix = path.suffix.lower()
+    if suffix in MESH_SUFFIXES:
+        from planning import scene_mesh
+
+        return scene_mesh.load_mesh_scene(path)
+    if suffix == ".toml":
+        try:
+            data = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise SceneError(f"scene file {path}: not valid TOML ({exc})") from exc
+        if "surfaces" in data:
+            from planning import scene_mesh
+
+            return scene_mesh.load_mesh_scene(path)
+        try:
+            return AnalyticScene(SceneSpec.model_validate({"name": path.stem, **data}))
+        except ValueError as exc:
+            raise SceneError(f"scene file {path}: {exc}") from exc
+    raise SceneError(f"scene file {path}: expected .toml, .stl, .ply or .obj")

@@ -1,0 +1,149 @@
+"""The ``saroa`` command line. Exit code 2 and a one-line reason for bad input."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any, NoReturn
+
+import numpy as np
+import typer
+
+from service.planning_job import BadInput, PlanningContext, parse_point_mm, plan_between
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Saroa trajectory service: plan, time, stream and guard the holder arm.",
+)
+scene_app = typer.Typer(no_args_is_help=True, help="Inspect scenes.")
+app.add_typer(scene_app, name="scene")
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print a one-line reason to stderr and exit."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def emit_json(obj: Any) -> None:
+    """One JSON object on stdout; NaN is never emitted (it is not JSON)."""
+    typer.echo(json.dumps(obj, allow_nan=False, default=_default))
+
+
+def _default(o: object) -> object:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+SceneOpt = Annotated[
+    str, typer.Option("--scene", help="bladder, cholecystectomy, or a scene/mesh file")
+]
+
+
+@app.command()
+def plan(
+    scene: SceneOpt = "bladder",
+    start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm (patient)")] = None,
+    goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm (patient)")] = None,
+    planner: Annotated[str, typer.Option(help="joint (the paper's) or position")] = "joint",
+    seed: Annotated[int, typer.Option(help="roadmap sampling seed")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Plan a tip path between two points in a scene."""
+    try:
+        if planner not in ("joint", "position"):
+            raise BadInput(f"--planner must be joint or position, got {planner!r}")
+        ctx = PlanningContext.open(scene)
+        spec_defaults = ctx.scene.export()
+        start_mm = (
+            parse_point_mm(start, "--start")
+            if start is not None
+            else np.asarray(spec_defaults["default_start_mm"], dtype=float)
+        )
+        goal_mm = (
+            parse_point_mm(goal, "--goal")
+            if goal is not None
+            else np.asarray(spec_defaults["default_goal_mm"], dtype=float)
+        )
+        report = plan_between(ctx, start_mm, goal_mm, planner, seed)
+    except BadInput as exc:
+        fail(str(exc))
+    res = report.result
+    if res.status.value in ("invalid_input", "start_invalid", "goal_invalid",
+                            "start_unreachable", "goal_unreachable"):
+        fail(res.reason)
+    out = report.to_json(ctx)
+    if as_json:
+        emit_json(out)
+    else:
+        typer.echo(f"{res.status.value}: {res.reason}")
+        typer.echo(
+            f"planner {res.planner}, scene {ctx.scene.name}, "
+            f"build {report.build_time_s * 1e3:.0f} ms, query {report.planning_time_s * 1e3:.1f} ms"
+        )
+        if out["metrics"]:
+            m = out["metrics"]
+            typer.echo(
+                f"psi_ave {m['psi_ave_deg']:.1f} deg, psi_max {m['psi_max_deg']:.1f} deg, "
+                f"max dpsi/ds {m['psi_rate_max_deg_per_mm']:.3f} deg/mm"
+            )
+            rng = ", ".join(f"{v:.1f}" for v in m["joint_range_deg"])
+            typer.echo(f"joint range (deg): {rng}")
+            clear = ", ".join(f"{k} {v:.1f}" for k, v in m["min_clearance_mm"].items())
+            typer.echo(f"min clearance (mm): {clear}")
+    if not res.ok:
+        raise typer.Exit(1)
+
+
+@scene_app.command("export")
+def scene_export(
+    name: Annotated[str, typer.Argument(help="scene name or file")],
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON (the default)")] = True,
+) -> None:
+    """Print a scene's primitives, port and base pose as JSON."""
+    try:
+        ctx = PlanningContext.open(name)
+    except BadInput as exc:
+        fail(str(exc))
+    del as_json
+    emit_json(ctx.scene.export())
+
+
+@app.command()
+def plot(
+    scene: SceneOpt = "bladder",
+    start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm")] = None,
+    goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
+    out: Annotated[Path, typer.Option(help="output folder for the PNGs")] = Path("out"),
+    seed: Annotated[int, typer.Option(help="roadmap sampling seed")] = 0,
+) -> None:
+    """Write the paper's figures: the scene in both spaces with a path, and the joint profile."""
+    from service.plots import write_figures
+
+    try:
+        ctx = PlanningContext.open(scene)
+        d = ctx.scene.export()
+        s = parse_point_mm(start, "--start") if start else np.asarray(d["default_start_mm"], float)
+        g = parse_point_mm(goal, "--goal") if goal else np.asarray(d["default_goal_mm"], float)
+        paths = write_figures(ctx, s, g, out, seed)
+    except BadInput as exc:
+        fail(str(exc))
+    for p in paths:
+        typer.echo(str(p))
+
+
+def main() -> None:
+    """Console entry point."""
+    try:
+        app()
+    except KeyboardInterrupt:  # pragma: no cover - interactive
+        sys.exit(130)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
