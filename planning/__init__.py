@@ -1,1 +1,2 @@
-"""Pure planning core: robot model, kinematics with the pivot constraint, scenes, joint-space obstacle mapping, planners, timing and path metrics."""
+"""Pure planning core: robot model, pivot kinematics, scenes, joint-space obstacle mapping,
+planners, timing and path metrics."""

@@ -89,9 +89,7 @@ class BoundaryMesh:
         return np.unique(e, axis=0)
 
 
-def map_boundary(
-    scene: Scene, kin: SaroaKinematics, n_directions: int = 5000
-) -> BoundaryMesh:
+def map_boundary(scene: Scene, kin: SaroaKinematics, n_directions: int = 5000) -> BoundaryMesh:
     """Map ``dX_a`` into joint space (paper Sec. "Collision region in joint space").
 
     Keeps the boundary points whose wrist is reachable (joint limits not applied: a
@@ -130,10 +128,43 @@ def implicit_curvature(
     Units: ``K`` in rad^-2, ``H`` in rad^-1 (joint space). See the module docstring for
     the corrected formulas and the sign convention.
     """
+    g, Hs = implicit_in_joint_space(scene, kin, mesh)
+    return implicit_surface_curvature(g, Hs)
+
+
+def implicit_surface_curvature(grad: FloatArray, hess: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Gaussian and mean curvature of ``Phi = 0`` from ``grad Phi`` (N, 3), ``Hess Phi`` (N, 3, 3).
+
+    Goldman, "Curvature formulas for implicit curves and surfaces" (2005):
+    ``K = -det([[H, g], [g^T, 0]]) / |g|^4``,
+    ``H = (|g|^2 tr(H) - g^T H g) / (2 |g|^3)`` (positive for a sphere with ``Phi < 0``
+    inside, i.e. a convex obstacle seen from free space).
+    """
+    m = grad.shape[0]
+    gn2 = np.einsum("ni,ni->n", grad, grad)
+    bordered = np.zeros((m, 4, 4))
+    bordered[:, :3, :3] = hess
+    bordered[:, :3, 3] = grad
+    bordered[:, 3, :3] = grad
+    gauss = -np.linalg.det(bordered) / gn2**2
+    mean = (
+        gn2 * np.trace(hess, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", grad, hess, grad)
+    ) / (2.0 * gn2**1.5)
+    return gauss, mean
+
+
+def implicit_in_joint_space(
+    scene: AnalyticScene, kin: SaroaKinematics, mesh: BoundaryMesh
+) -> tuple[FloatArray, FloatArray]:
+    """``grad Phi`` (M, 3) and ``Hess Phi`` (M, 3, 3) of ``Phi(q) = F(K(q))`` per vertex.
+
+    ``grad Phi = J^T grad F``, ``Hess Phi = J^T H(F) J + H_o`` with
+    ``(H_o)_ij = sum_k dF/dx_k d^2 x_k / dq_i dq_j`` (paper Eq. Gaussian, indices corrected).
+    """
     m = mesh.q_rad.shape[0]
     kx, ky, kz = kin.tip_jets(mesh.q_rad)
-    J = np.stack([kx.grad, ky.grad, kz.grad], axis=1)  # (M, 3 x-coords, 3 q)
-    HK = np.stack([kx.hess, ky.hess, kz.hess], axis=1)  # (M, 3, 3, 3)
+    J = np.stack([kx.grad, ky.grad, kz.grad], axis=1)
+    HK = np.stack([kx.hess, ky.hess, kz.hess], axis=1)
     gF = np.zeros((m, 3))
     HF = np.zeros((m, 3, 3))
     for i, prim in enumerate(scene.primitives):
@@ -145,20 +176,12 @@ def implicit_curvature(
         gF[sel] = sign * grad
         HF[sel] = sign * hess
     g = np.einsum("nki,nk->ni", J, gF)
-    Hs = np.einsum("nki,nkl,nlj->nij", J, HF, J) + np.einsum("nk,nkij->nij", gF, HK)
-    gn2 = np.einsum("ni,ni->n", g, g)
-    bordered = np.zeros((m, 4, 4))
-    bordered[:, :3, :3] = Hs
-    bordered[:, :3, 3] = g
-    bordered[:, 3, :3] = g
-    gauss = -np.linalg.det(bordered) / gn2**2
-    mean = (gn2 * np.trace(Hs, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", g, Hs, g)) / (
-        2.0 * gn2**1.5
-    )
-    return gauss, mean
+    return g, np.einsum("nki,nkl,nlj->nij", J, HF, J) + np.einsum("nk,nkij->nij", gF, HK)
 
 
-def discrete_curvature(mesh: BoundaryMesh, free_normal: FloatArray) -> tuple[FloatArray, FloatArray]:
+def discrete_curvature(
+    mesh: BoundaryMesh, free_normal: FloatArray
+) -> tuple[FloatArray, FloatArray]:
     """Discrete Gaussian (angle deficit) and mean (cotangent Laplacian) curvature, (M,).
 
     ``free_normal`` (M, 3) points from the surface into free space; boundary vertices of
@@ -170,18 +193,20 @@ def discrete_curvature(mesh: BoundaryMesh, free_normal: FloatArray) -> tuple[Flo
     area = np.zeros(m)
     lap = np.zeros((m, 3))
     for k in range(3):
-        i, j, l = t[:, k], t[:, (k + 1) % 3], t[:, (k + 2) % 3]
-        a, b = q[j] - q[i], q[l] - q[i]
-        cosang = np.einsum("ni,ni->n", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        i, j, o = t[:, k], t[:, (k + 1) % 3], t[:, (k + 2) % 3]
+        a, b = q[j] - q[i], q[o] - q[i]
+        cosang = np.einsum("ni,ni->n", a, b) / (
+            np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        )
         ang = np.arccos(np.clip(cosang, -1.0, 1.0))
         np.add.at(angle_sum, i, ang)
         tri_area = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
         np.add.at(area, i, tri_area / 3.0)
         # cotangent of the angle at i weights the opposite edge (j, l)
         cot = cosang / np.maximum(np.sqrt(1.0 - np.clip(cosang, -1.0, 1.0) ** 2), 1e-12)
-        d = q[l] - q[j]
+        d = q[o] - q[j]
         np.add.at(lap, j, 0.5 * cot[:, None] * d)
-        np.add.at(lap, l, -0.5 * cot[:, None] * d)
+        np.add.at(lap, o, -0.5 * cot[:, None] * d)
     edges = mesh.edges
     count = np.bincount(edges.ravel(), minlength=m)
     tri_count = np.bincount(t.ravel(), minlength=m)
@@ -195,9 +220,7 @@ def discrete_curvature(mesh: BoundaryMesh, free_normal: FloatArray) -> tuple[Flo
     return gauss, mean
 
 
-def free_side_normals(
-    kin: SaroaKinematics, mesh: BoundaryMesh, step_mm: float = 1.0
-) -> FloatArray:
+def free_side_normals(kin: SaroaKinematics, mesh: BoundaryMesh, step_mm: float = 1.0) -> FloatArray:
     """Unit vectors in joint space from each boundary vertex toward free space, (M, 3).
 
     Free space is toward the port along each ray (the scene is star-shaped), so the
@@ -206,7 +229,7 @@ def free_side_normals(
     x_in = mesh.x_mm - step_mm * mesh.directions
     q_in = kin.ik(x_in).q5d_rad[:, :3]
     v = q_in - mesh.q_rad
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+    return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
 
 
 @dataclass(frozen=True)
@@ -253,9 +276,10 @@ def _supporting_plane_violation(q: FloatArray, n: FloatArray, eps: float) -> flo
     """
     worst = 0
     for s in range(0, q.shape[0], 512):
-        d = np.einsum("jk,ik->ij", q, n[s : s + 512]) - np.einsum(
-            "ik,ik->i", q[s : s + 512], n[s : s + 512]
-        )[:, None]
+        d = (
+            np.einsum("jk,ik->ij", q, n[s : s + 512])
+            - np.einsum("ik,ik->i", q[s : s + 512], n[s : s + 512])[:, None]
+        )
         worst += int(np.count_nonzero(d > eps))
     return worst / float(q.shape[0] ** 2)
 

@@ -69,7 +69,7 @@ def sample_pairs(
 ) -> FloatArray:
     """``n_pairs`` start/goal pairs (n, 2, 3) mm at least ``min_separation_mm`` apart."""
     tips = sample_valid_tips(kin, scene, 8 * n_pairs, rng, margin_mm)
-    pairs = []
+    pairs: list[tuple[FloatArray, FloatArray]] = []
     i = 0
     while len(pairs) < n_pairs and i + 1 < tips.shape[0]:
         a, b = tips[i], tips[i + 1]

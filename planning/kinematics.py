@@ -100,7 +100,7 @@ class IKResult:
     @property
     def ok(self) -> BoolArray:
         """Rows that are reachable within all limits, shape (N,)."""
-        return self.status == IKStatus.OK
+        return np.asarray(self.status == IKStatus.OK)
 
 
 class UnreachableError(ValueError):
@@ -164,7 +164,7 @@ class SaroaKinematics:
         _, j5, d = self.forward5(q5d_rad)
         v = self.port_mm - j5
         along = np.einsum("ni,ni->n", v, d)
-        return np.linalg.norm(v - along[:, None] * d, axis=1)
+        return np.asarray(np.linalg.norm(v - along[:, None] * d, axis=1))
 
     def wrist_angles_rad(self, q_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``q4 = f(q)`` and ``q5 = g(q)`` under the pivot constraint, (N, 3) -> 2 x (N,)."""
@@ -189,7 +189,7 @@ class SaroaKinematics:
         """``x = K(q)``: the tip under the pivot constraint, (N, 3) -> (N, 3), mm."""
         j5 = self.wrist_mm(q_rad)
         v = self.port_mm - j5
-        return j5 + self.forceps_mm * v / np.linalg.norm(v, axis=1, keepdims=True)
+        return np.asarray(j5 + self.forceps_mm * v / np.linalg.norm(v, axis=1, keepdims=True))
 
     # ----------------------------------------------------------------- jets
     def _wrist_jets(self, q: tuple[Jet, Jet, Jet]) -> tuple[Jet, Jet, Jet]:
@@ -228,7 +228,7 @@ class SaroaKinematics:
         """Paper Eq. metric: ``G_q = I + grad f grad f^T + grad g grad g^T``, (N, 3, 3)."""
         f, g = self.wrist_angle_jets(q_rad)
         outer = np.einsum("ni,nj->nij", f.grad, f.grad) + np.einsum("ni,nj->nij", g.grad, g.grad)
-        return np.eye(3)[None] + outer
+        return np.asarray(np.eye(3)[None] + outer)
 
     # ----------------------------------------------------------------- inverse
     def q_from_wrist(
@@ -308,9 +308,8 @@ class SaroaKinematics:
     def within_limits(self, q5d_rad: FloatArray, tol_rad: float = 0.0) -> BoolArray:
         """Rows of (N, 5) inside all five position limits (widened by ``tol_rad``)."""
         q = np.atleast_2d(q5d_rad)
-        return np.all(
-            (q >= self.q_min_rad - tol_rad) & (q <= self.q_max_rad + tol_rad), axis=1
-        ) & np.all(np.isfinite(q), axis=1)
+        inside = np.all((q >= self.q_min_rad - tol_rad) & (q <= self.q_max_rad + tol_rad), axis=1)
+        return np.asarray(inside & np.all(np.isfinite(q), axis=1))
 
     def limit_violation(self, q5d_rad: FloatArray) -> str:
         """Names the first joint out of its limit, with value and limit in degrees."""

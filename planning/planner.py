@@ -146,8 +146,13 @@ def _graph_path(
     n_nodes: int, edges: IntArray, costs: FloatArray, src: int, dst: int
 ) -> tuple[list[int], float]:
     g = coo_matrix(
-        (np.concatenate([costs, costs]), (np.concatenate([edges[:, 0], edges[:, 1]]),
-         np.concatenate([edges[:, 1], edges[:, 0]]))),
+        (
+            np.concatenate([costs, costs]),
+            (
+                np.concatenate([edges[:, 0], edges[:, 1]]),
+                np.concatenate([edges[:, 1], edges[:, 0]]),
+            ),
+        ),
         shape=(n_nodes, n_nodes),
     ).tocsr()
     dist, pred = dijkstra(g, directed=True, indices=src, return_predecessors=True)
@@ -353,15 +358,19 @@ class JointSpacePlanner:
             code = int(self.valid(q[None])[0])
             if code:
                 return PlanResult(
-                    status, f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
+                    status,
+                    f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
                     self.name,
                 )
         rm = self.roadmap
         n = rm.nodes.shape[0]
         s_idx, s_cost = self._connect(rm, qs)
         t_idx, t_cost = self._connect(rm, qt)
-        edges = [rm.edges, np.column_stack([np.full(s_idx.size, n), s_idx]),
-                 np.column_stack([np.full(t_idx.size, n + 1), t_idx])]
+        edges = [
+            rm.edges,
+            np.column_stack([np.full(s_idx.size, n), s_idx]),
+            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
+        ]
         costs = [rm.costs, s_cost, t_cost]
         if self._edges_valid(qs[None], qt[None])[0]:
             edges.append(np.array([[n, n + 1]]))
@@ -453,8 +462,16 @@ def _verify_clearance(
             nodes_q_rad=poly,
         )
     return PlanResult(
-        PlanStatus.SUCCESS, f"path found ({passes} spline repair passes)", planner,
-        q5d, tip, wrist, poly, knots, passes, cost,
+        PlanStatus.SUCCESS,
+        f"path found ({passes} spline repair passes)",
+        planner,
+        q5d,
+        tip,
+        wrist,
+        poly,
+        knots,
+        passes,
+        cost,
     )
 
 
@@ -525,9 +542,15 @@ class PositionSpacePlanner:
         edges = edges[valid]
         costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
         self._roadmap = Roadmap(
-            nodes, edges, costs, cKDTree(nodes),
-            {"nodes": float(nodes.shape[0]), "edges": float(edges.shape[0]),
-             "edges_cut_fraction": cut},
+            nodes,
+            edges,
+            costs,
+            cKDTree(nodes),
+            {
+                "nodes": float(nodes.shape[0]),
+                "edges": float(edges.shape[0]),
+                "edges_cut_fraction": cut,
+            },
         )
         return self._roadmap
 
@@ -559,8 +582,11 @@ class PositionSpacePlanner:
         n = rm.nodes.shape[0]
         s_idx, s_cost = self._connect(rm, xs)
         t_idx, t_cost = self._connect(rm, xt)
-        edges = [rm.edges, np.column_stack([np.full(s_idx.size, n), s_idx]),
-                 np.column_stack([np.full(t_idx.size, n + 1), t_idx])]
+        edges = [
+            rm.edges,
+            np.column_stack([np.full(s_idx.size, n), s_idx]),
+            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
+        ]
         costs = [rm.costs, s_cost, t_cost]
         if self._edges_valid(xs[None], xt[None])[0]:
             edges.append(np.array([[n, n + 1]]))
@@ -573,7 +599,7 @@ class PositionSpacePlanner:
                 self.name,
             )
         poly_x = np.vstack([rm.nodes, xs, xt])[path]
-        step_mm = self.kin.forceps_mm * self.params.path_step_rad
+        step_mm = 0.5 * self.params.edge_step_mm
         samples, knots, passes, why = spline_with_repair(
             poly_x, self.valid, step_mm, self.params.repair_passes
         )

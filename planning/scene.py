@@ -273,7 +273,6 @@ class Ellipsoid:
         best = np.minimum(dist(0.5 * (lo + hi)[:, None])[:, 0], vals[np.arange(n), k])
         return np.asarray(best)
 
-
     def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
         """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
 
@@ -285,10 +284,12 @@ class Ellipsoid:
             d = self.segment_distance_mm(a, b)
             i = int(np.argmin(d))
             return float(d[i]), i
-        outer = Ellipsoid(self.name, self.kind, self.center_mm,
-                          np.full(3, self.radii_mm.max()), self.forbidden)
-        inner = Ellipsoid(self.name, self.kind, self.center_mm,
-                          np.full(3, self.radii_mm.min()), self.forbidden)
+        outer = Ellipsoid(
+            self.name, self.kind, self.center_mm, np.full(3, self.radii_mm.max()), self.forbidden
+        )
+        inner = Ellipsoid(
+            self.name, self.kind, self.center_mm, np.full(3, self.radii_mm.min()), self.forbidden
+        )
         lower = outer.segment_distance_mm(a, b)
         upper = inner.segment_distance_mm(a, b)
         cand = np.flatnonzero(lower <= upper.min())
@@ -334,7 +335,9 @@ class AnalyticScene:
         prims = []
         for p in self.spec.primitives:
             grow = margin_mm if p.forbidden == "inside" else -margin_mm
-            prims.append(p.model_copy(update={"radii_mm": tuple(float(r + grow) for r in p.radii_mm)}))
+            prims.append(
+                p.model_copy(update={"radii_mm": tuple(float(r + grow) for r in p.radii_mm)})
+            )
         return AnalyticScene(self.spec.model_copy(update={"primitives": tuple(prims)}))
 
     @property
@@ -376,7 +379,9 @@ class AnalyticScene:
 
     def forbidden_value(self, x_mm: FloatArray) -> FloatArray:
         """Negative inside any forbidden region (min over primitives), (N,)."""
-        return np.min(np.stack([p.forbidden_value(x_mm) for p in self.primitives]), axis=0)
+        return np.asarray(
+            np.min(np.stack([p.forbidden_value(x_mm) for p in self.primitives]), axis=0)
+        )
 
     def tip_clearance_mm(self, x_mm: FloatArray) -> dict[str, FloatArray]:
         """Signed distance from points (N, 3) to each primitive's surface, mm.
@@ -480,18 +485,20 @@ def load_scene(name_or_path: str) -> Scene:
         )
     suffix = path.suffix.lower()
     if suffix in MESH_SUFFIXES:
-        from planning import scene_mesh
+        from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
 
-        return scene_mesh.load_mesh_scene(path)
+        loaded: Scene = scene_mesh.load_mesh_scene(path)
+        return loaded
     if suffix == ".toml":
         try:
             data = tomllib.loads(path.read_text())
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise SceneError(f"scene file {path}: not valid TOML ({exc})") from exc
         if "surfaces" in data:
-            from planning import scene_mesh
+            from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
 
-            return scene_mesh.load_mesh_scene(path)
+            mesh_scene: Scene = scene_mesh.load_mesh_scene(path)
+            return mesh_scene
         try:
             return AnalyticScene(SceneSpec.model_validate({"name": path.stem, **data}))
         except ValueError as exc:

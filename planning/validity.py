@@ -3,8 +3,8 @@
 A configuration ``q = (q1, q2, q3)`` is valid when all five joints (with ``q4 = f(q)``,
 ``q5 = g(q)``) are inside their limits, the tip is below the port and inserted by at least
 ``min_insertion_mm`` (and less than the forceps length), and tip and shaft are free:
-``depth < r(direction)`` in the scene inflated by the planning margin (``Scene.inflated``) (the scene is
-star-shaped around the port, so the test is exact for the inflated scene).
+``depth < r(direction)`` in the scene inflated by the planning margin (``Scene.inflated``;
+the scene is star-shaped around the port, so the test is exact for the inflated scene).
 """
 
 from __future__ import annotations

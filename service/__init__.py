@@ -1,1 +1,2 @@
-"""The service edge: command line, zenoh plan-and-execute, streaming loop, rerun recording and journal."""
+"""The service edge: command line, zenoh plan-and-execute, streaming loop, rerun recording
+and the journal."""

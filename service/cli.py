@@ -74,8 +74,13 @@ def plan(
     except BadInput as exc:
         fail(str(exc))
     res = report.result
-    if res.status.value in ("invalid_input", "start_invalid", "goal_invalid",
-                            "start_unreachable", "goal_unreachable"):
+    if res.status.value in (
+        "invalid_input",
+        "start_invalid",
+        "goal_invalid",
+        "start_unreachable",
+        "goal_unreachable",
+    ):
         fail(res.reason)
     out = report.to_json(ctx)
     if as_json:

@@ -27,8 +27,13 @@ def write_figures(
     results: dict[str, PlanResult] = {}
     for kind in ("joint", "position"):
         res = ctx.planner(kind, seed).plan(start_mm, goal_mm)
-        if res.status.value in ("start_invalid", "goal_invalid", "start_unreachable",
-                                "goal_unreachable", "invalid_input"):
+        if res.status.value in (
+            "start_invalid",
+            "goal_invalid",
+            "start_unreachable",
+            "goal_unreachable",
+            "invalid_input",
+        ):
             raise BadInput(res.reason)
         results[kind] = res
     mesh = cspace.map_boundary(ctx.scene, ctx.kin, 5000)
@@ -43,8 +48,13 @@ def write_figures(
     for kind, style in (("joint", "-"), ("position", "--")):
         r = results[kind]
         if r.ok:
-            ax.plot(*r.tip_mm.T, style, lw=2.5, c="k" if kind == "joint" else "#2e86de",
-                    label=f"{kind}-space path")
+            ax.plot(
+                *r.tip_mm.T,
+                style,
+                lw=2.5,
+                c="k" if kind == "joint" else "#2e86de",
+                label=f"{kind}-space path",
+            )
     ax.scatter(*port, c="k", marker="^", s=60, label="port")
     ax.set(xlabel="x mm", ylabel="y mm", zlabel="z mm", title=f"{ctx.scene.name}: position space")
     ax.legend(loc="upper left", fontsize=7)
@@ -56,8 +66,13 @@ def write_figures(
     for kind, style in (("joint", "-"), ("position", "--")):
         r = results[kind]
         if r.ok:
-            ax2.plot(*np.degrees(r.q_rad[:, :3]).T, style, lw=2.5,
-                     c="k" if kind == "joint" else "#2e86de", label=f"{kind}-space path")
+            ax2.plot(
+                *np.degrees(r.q_rad[:, :3]).T,
+                style,
+                lw=2.5,
+                c="k" if kind == "joint" else "#2e86de",
+                label=f"{kind}-space path",
+            )
     ax2.set(xlabel="q1 deg", ylabel="q2 deg", zlabel="q3 deg", title="joint space (dQ_a)")
     ax2.legend(loc="upper left", fontsize=7)
     fig.tight_layout()
@@ -73,8 +88,9 @@ def write_figures(
             for j in range(5):
                 ax_p.plot(s, np.degrees(r.q_rad[:, j]), label=f"q{j + 1}")
         title = "position space" if kind == "position" else "joint space (proposed)"
-        ax_p.set(title=f"{title}: {r.status.value}", xlabel="path parameter",
-                 ylabel="joint angle deg")
+        ax_p.set(
+            title=f"{title}: {r.status.value}", xlabel="path parameter", ylabel="joint angle deg"
+        )
         ax_p.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()

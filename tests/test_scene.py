@@ -1,0 +1,165 @@
+"""Scenes: the paper's dimensions, r(theta, phi), the star-shaped test, distances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planning.scene import (
+    AnalyticScene,
+    Ellipsoid,
+    SceneError,
+    direction,
+    load_builtin_scene,
+    load_scene,
+)
+
+
+def test_cholecystectomy_port_lies_on_the_cavity_wall() -> None:
+    s = load_builtin_scene("cholecystectomy")
+    cavity = s.primitives[0]
+    assert cavity.name == "cavity"
+    assert abs(cavity.implicit(s.port_mm[None])[0]) < 1e-12
+    liver, gall = s.organs
+    assert np.isclose(s.port_mm[2] - liver.center_mm[2], 50 * np.sqrt(3) + 20)  # 107 mm
+    assert np.isclose(s.port_mm[2] - gall.center_mm[2], 50 * np.sqrt(3) + 70)  # 157 mm
+
+
+def test_bladder_blocks_every_direction_within_30_degrees() -> None:
+    s = load_builtin_scene("bladder")
+    for alpha in np.radians([0.0, 10.0, 29.5]):
+        e = direction(np.full(36, np.pi - alpha), np.linspace(0, 2 * np.pi, 36))
+        assert np.all(s.boundary_primitive(e) == 1)
+        # first hit on the sphere of r = 75 centred 150 below the port
+        r = s.radial_distance_mm(e)
+        expect = 150 * np.cos(alpha) - np.sqrt(75**2 - (150 * np.sin(alpha)) ** 2)
+        assert np.allclose(r, expect)
+    e = direction(np.full(36, np.pi - np.radians(31.0)), np.linspace(0, 2 * np.pi, 36))
+    assert np.all(s.boundary_primitive(e) == 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    theta=st.floats(np.pi / 2 + 0.01, np.pi),
+    phi=st.floats(0, 2 * np.pi),
+    frac=st.floats(0.0, 0.999),
+)
+def test_star_shaped_test_matches_the_implicit_functions(
+    theta: float, phi: float, frac: float
+) -> None:
+    for name in ("bladder", "cholecystectomy"):
+        s = load_builtin_scene(name)
+        e = direction(np.array([theta]), np.array([phi]))
+        r = s.radial_distance_mm(e)[0]
+        inside = s.port_mm + frac * r * e
+        beyond = s.port_mm + (r + 1.0) * e
+        if frac * r > 1e-6:
+            assert s.is_free(inside)[0]
+            # every point between port and tip is free: the shaft is covered
+            assert np.all(
+                s.forbidden_value(s.port_mm + np.linspace(1e-3, frac, 8)[:, None] * r * e) > -1e-9
+            )
+        assert not s.is_free(beyond)[0]
+        assert s.forbidden_value(beyond)[0] < 0
+
+
+def test_point_distance_to_an_ellipsoid_is_exact() -> None:
+    e = Ellipsoid("e", "organ", np.array([1.0, 2.0, 3.0]), np.array([50.0, 60.0, 20.0]), "inside")
+    rng = np.random.default_rng(0)
+    x = e.center_mm + rng.normal(size=(500, 3)) * 60
+    d = e.surface_distance_mm(x)
+    u = rng.normal(size=(400_000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    surf = e.center_mm + u * e.radii_mm
+    from scipy.spatial import cKDTree
+
+    dense, _ = cKDTree(surf).query(x)
+    assert np.all(d <= dense + 1e-9)  # never more than a surface sample's distance
+    assert np.percentile(dense - d, 99) < 0.05
+    assert np.max(dense - d) < 0.3
+
+
+def test_segment_distance_matches_dense_sampling() -> None:
+    rng = np.random.default_rng(2)
+    for radii in ([75.0, 75.0, 75.0], [50.0, 60.0, 20.0]):
+        e = Ellipsoid("e", "organ", np.zeros(3), np.array(radii), "inside")
+        a = rng.normal(size=(50, 3)) * 150
+        b = rng.normal(size=(50, 3)) * 150
+        d = e.segment_distance_mm(a, b)
+        t = np.linspace(0, 1, 2001)
+        dense = np.min(np.stack([e.signed_distance_mm(a + ti * (b - a)) for ti in t]), axis=0)
+        assert np.allclose(d, dense, atol=0.05)
+        value, idx = e.min_segment_distance_mm(a, b)
+        assert np.isclose(value, dense.min(), atol=0.05) and np.isclose(d[idx], value)
+
+
+def test_inflated_scene_grows_organs_and_shrinks_the_cavity() -> None:
+    s = load_builtin_scene("bladder")
+    g = s.inflated(3.0)
+    assert np.allclose(g.primitives[1].radii_mm, 78.0)
+    assert np.allclose(g.primitives[0].radii_mm, 247.0)
+    e = direction(np.array([np.pi]), np.array([0.0]))
+    assert np.isclose(g.radial_distance_mm(e)[0], s.radial_distance_mm(e)[0] - 3.0)
+
+
+def test_export_has_what_an_independent_checker_needs() -> None:
+    d = load_builtin_scene("cholecystectomy").export()
+    assert d["port_mm"] == [750.0, 0.0, -300.0]
+    kinds = {p["name"]: p["forbidden"] for p in d["primitives"]}  # type: ignore[index]
+    assert kinds == {"cavity": "outside", "liver": "inside", "gallbladder": "inside"}
+
+
+def test_unknown_scene_and_bad_file_are_clear_errors(tmp_path) -> None:
+    with pytest.raises(SceneError, match="unknown scene 'kidney'"):
+        load_scene("kidney")
+    bad = tmp_path / "s.toml"
+    bad.write_text("this is not toml = = =")
+    with pytest.raises(SceneError, match="not valid TOML"):
+        load_scene(str(bad))
+    neg = tmp_path / "neg.toml"
+    neg.write_text(
+        """description = "x"
+default_start_mm = [0, 0, 0]
+default_goal_mm = [0, 0, 0]
+[setup]
+port_mm_patient = [0, 0, 0]
+base_mm_patient = [0, 0, 0]
+[[primitives]]
+name = "c"
+kind = "cavity"
+center_mm = [0, 0, 0]
+radii_mm = [1, -2, 3]
+forbidden = "outside"
+"""
+    )
+    with pytest.raises(SceneError, match="radii_mm must be finite and positive"):
+        load_scene(str(neg))
+
+
+def test_analytic_scene_file_round_trip(tmp_path) -> None:
+    src = load_builtin_scene("bladder")
+    import tomllib
+    from importlib import resources
+
+    data = tomllib.loads(resources.files("planning").joinpath("data/scenes.toml").read_text())
+    bladder = data["bladder"]
+    lines = [
+        f'description = "{bladder["description"]}"',
+        f"default_start_mm = {bladder['default_start_mm']}",
+        f"default_goal_mm = {bladder['default_goal_mm']}",
+        "[setup]",
+    ]
+    for k, v in bladder["setup"].items():
+        lines.append(f"{k} = {v}")
+    for p in bladder["primitives"]:
+        lines.append("[[primitives]]")
+        for k, v in p.items():
+            lines.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v}")
+    f = tmp_path / "mine.toml"
+    f.write_text("\n".join(lines))
+    s = load_scene(str(f))
+    assert isinstance(s, AnalyticScene)
+    e = direction(np.linspace(np.pi / 2 + 0.1, np.pi, 20), np.linspace(0, 6, 20))
+    assert np.allclose(s.radial_distance_mm(e), src.radial_distance_mm(e))
