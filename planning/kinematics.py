@@ -224,10 +224,47 @@ class SaroaKinematics:
         inv_n = self.forceps_mm / jet.sqrt(vx.square() + vy.square() + vz.square())
         return x + vx * inv_n, y + vy * inv_n, z + vz * inv_n
 
+    def wrist_angle_gradients(self, q_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``grad f`` and ``grad g`` (N, 3) by the first-order chain rule (no Hessians).
+
+        ``v = p - j5(q)`` is turned into the forearm frame, ``w = R(a) v`` with
+        ``a = yaw + q1 + q3``; then ``f = atan2(w_y, -w_z)`` and
+        ``g = atan2(sqrt(w_y^2 + w_z^2), w_x)``. Equal to the jets' gradients.
+        """
+        q = np.atleast_2d(q_rad)
+        a1 = self.base_yaw_rad + q[:, 0]
+        a = a1 + q[:, 2]
+        c1, s1, ca, sa = np.cos(a1), np.sin(a1), np.cos(a), np.sin(a)
+        c2, s2 = np.cos(q[:, 1]), np.sin(q[:, 1])
+        n = q.shape[0]
+        dj5 = np.zeros((n, 3, 3))  # d j5 / d q, rows x, y, z
+        dj5[:, 0, 0] = -self.l2_mm * c2 * s1 - self.r2_mm * sa
+        dj5[:, 1, 0] = self.l2_mm * c2 * c1 + self.r2_mm * ca
+        dj5[:, 0, 1] = -self.l2_mm * s2 * c1
+        dj5[:, 1, 1] = -self.l2_mm * s2 * s1
+        dj5[:, 2, 1] = self.l2_mm * c2
+        dj5[:, 0, 2] = -self.r2_mm * sa
+        dj5[:, 1, 2] = self.r2_mm * ca
+        v = self.port_mm - self.wrist_mm(q)
+        dv = -dj5
+        wx = ca * v[:, 0] + sa * v[:, 1]
+        wy = -sa * v[:, 0] + ca * v[:, 1]
+        wz = v[:, 2]
+        da = np.array([1.0, 0.0, 1.0])
+        gwx = ca[:, None] * dv[:, 0] + sa[:, None] * dv[:, 1] + wy[:, None] * da
+        gwy = -sa[:, None] * dv[:, 0] + ca[:, None] * dv[:, 1] - wx[:, None] * da
+        gwz = dv[:, 2]
+        r2 = wy**2 + wz**2
+        grad_f = (-wz[:, None] * gwy + wy[:, None] * gwz) / r2[:, None]
+        rho = np.sqrt(r2)
+        grho = (wy[:, None] * gwy + wz[:, None] * gwz) / rho[:, None]
+        grad_g = (wx[:, None] * grho - rho[:, None] * gwx) / (r2 + wx**2)[:, None]
+        return grad_f, grad_g
+
     def metric_q(self, q_rad: FloatArray) -> FloatArray:
         """Paper Eq. metric: ``G_q = I + grad f grad f^T + grad g grad g^T``, (N, 3, 3)."""
-        f, g = self.wrist_angle_jets(q_rad)
-        outer = np.einsum("ni,nj->nij", f.grad, f.grad) + np.einsum("ni,nj->nij", g.grad, g.grad)
+        gf, gg = self.wrist_angle_gradients(q_rad)
+        outer = np.einsum("ni,nj->nij", gf, gf) + np.einsum("ni,nj->nij", gg, gg)
         return np.asarray(np.eye(3)[None] + outer)
 
     # ----------------------------------------------------------------- inverse

@@ -80,6 +80,11 @@ class PlannerParams(BaseModel):
     path_step_rad: float = Field(np.radians(0.25), gt=0, description="spline check step")
     connect_k: int = Field(12, ge=1, le=64, description="nearest nodes tried per endpoint")
     repair_passes: int = Field(8, ge=0, le=20)
+    shortcut: bool = Field(
+        True,
+        description="replace runs of Dijkstra nodes by a straight valid edge when that does "
+        "not raise the path's cost under the same edge cost (removes roadmap zigzag)",
+    )
     barrier_includes_limits: bool = Field(
         True, description="the joint-limit faces count as forbidden boundary in q_a"
     )
@@ -162,6 +167,51 @@ def _graph_path(
     while path[-1] != src:
         path.append(int(pred[path[-1]]))
     return path[::-1], float(dist[dst])
+
+
+def shortcut_path(
+    nodes: FloatArray,
+    edge_cost: Callable[[FloatArray, FloatArray], FloatArray],
+    edges_valid: Callable[[FloatArray, FloatArray], NDArray[np.bool_]],
+    piece: float,
+) -> FloatArray:
+    """Greedy shortcutting of a node path (K, d) that never raises its cost.
+
+    From each kept node, the farthest later node whose straight segment is valid and whose
+    cost (the edge cost summed over pieces of length ``<= piece``) does not exceed the
+    path's cost between them becomes the next node. The cost is the planner's own (paper
+    Eq. edge or Eq. cost_x), so the result is a better solution of the same problem.
+    """
+    if nodes.shape[0] <= 2:
+        return nodes
+    seg_cost = edge_cost(nodes[:-1], nodes[1:])
+    cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
+
+    out = [0]
+    i = 0
+    last = nodes.shape[0] - 1
+    while i < last:
+        nxt = i + 1
+        cands = np.arange(last, i + 1, -1)
+        start = np.broadcast_to(nodes[i], (cands.size, nodes.shape[1]))
+        cands = cands[edges_valid(start, nodes[cands])]
+        if cands.size:
+            # every candidate's straight cost in one batch: pieces of length <= piece
+            ends = nodes[cands]
+            n = np.maximum(np.ceil(np.linalg.norm(ends - nodes[i], axis=1) / piece), 1).astype(int)
+            owner = np.repeat(np.arange(cands.size), n)
+            first = np.concatenate([[0], np.cumsum(n)[:-1]])
+            k = np.arange(owner.size) - first[owner]
+            t0 = (k / n[owner])[:, None]
+            t1 = ((k + 1) / n[owner])[:, None]
+            d = ends[owner] - nodes[i]
+            costs = np.add.reduceat(edge_cost(nodes[i] + t0 * d, nodes[i] + t1 * d), first)
+            better = np.flatnonzero(costs <= cum[cands] - cum[i])
+            if better.size:
+                nxt = int(cands[better[0]])
+        out.append(nxt)
+        i = nxt
+    return nodes[out]
 
 
 def _spline(knots: FloatArray) -> tuple[CubicSpline, float]:
@@ -384,6 +434,11 @@ class JointSpacePlanner:
                 self.name,
             )
         poly = all_nodes[path]
+        if self.params.shortcut:
+            piece = float(
+                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
+            )
+            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, piece)
         samples, knots, passes, why = spline_with_repair(
             poly, self.valid, self.params.path_step_rad, self.params.repair_passes
         )
@@ -599,6 +654,11 @@ class PositionSpacePlanner:
                 self.name,
             )
         poly_x = np.vstack([rm.nodes, xs, xt])[path]
+        if self.params.shortcut:
+            piece = float(
+                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
+            )
+            poly_x = shortcut_path(poly_x, self.edge_cost, self._edges_valid, piece)
         step_mm = 0.5 * self.params.edge_step_mm
         samples, knots, passes, why = spline_with_repair(
             poly_x, self.valid, step_mm, self.params.repair_passes

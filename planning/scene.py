@@ -237,8 +237,10 @@ class Ellipsoid:
         """Minimum signed distance over segments a -> b (N, 3) for a forbidden inside.
 
         Spheres: closed form (closest point of the segment to the centre). Ellipsoids: the
-        distance to a convex body is convex along a segment; 9 samples bracket the
-        minimum, then golden-section search refines it to ~1e-3 of the segment length.
+        distance to a convex body is convex and smooth along a segment outside it; a
+        33-point grid brackets the minimum, a 17-point grid refines it and a parabola
+        through the best three samples locates it (error well below 0.01 mm for organ-sized
+        ellipsoids; the tests compare with 2001-point sampling).
         """
         a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
         ab = b - a
@@ -257,27 +259,34 @@ class Ellipsoid:
             return self.signed_distance_mm(pts.reshape(-1, 3)).reshape(t.shape)
 
         n = a.shape[0]
-        grid = np.linspace(0.0, 1.0, 9)
-        vals = dist(np.broadcast_to(grid, (n, 9)))
+        rows = np.arange(n)
+        # coarse grid, a fine grid in the bracket around its minimum, then the vertex of
+        # the parabola through the best three fine samples (the distance is smooth and
+        # convex along the segment): three batched evaluations in all.
+        grid = np.linspace(0.0, 1.0, 33)
+        vals = dist(np.broadcast_to(grid, (n, 33)))
         k = np.argmin(vals, axis=1)
         lo = grid[np.maximum(k - 1, 0)]
-        hi = grid[np.minimum(k + 1, 8)]
-        ratio = (np.sqrt(5.0) - 1.0) / 2.0
-        for _ in range(12):
-            ta = hi - ratio * (hi - lo)
-            tb = lo + ratio * (hi - lo)
-            d = dist(np.column_stack([ta, tb]))
-            closer_a = d[:, 0] < d[:, 1]
-            hi = np.where(closer_a, tb, hi)
-            lo = np.where(closer_a, lo, ta)
-        best = np.minimum(dist(0.5 * (lo + hi)[:, None])[:, 0], vals[np.arange(n), k])
+        hi = grid[np.minimum(k + 1, 32)]
+        fine = lo[:, None] + np.linspace(0.0, 1.0, 17)[None, :] * (hi - lo)[:, None]
+        fvals = dist(fine)
+        j = np.clip(np.argmin(fvals, axis=1), 1, 15)
+        t0, t1, t2 = fine[rows, j - 1], fine[rows, j], fine[rows, j + 1]
+        f0, f1, f2 = fvals[rows, j - 1], fvals[rows, j], fvals[rows, j + 1]
+        den = (t1 - t0) * (f1 - f2) - (t1 - t2) * (f1 - f0)
+        num = (t1 - t0) ** 2 * (f1 - f2) - (t1 - t2) ** 2 * (f1 - f0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tv = np.where(np.abs(den) > 1e-300, t1 - 0.5 * num / den, t1)
+        tv = np.clip(np.nan_to_num(tv, nan=0.5), t0, t2)
+        best = np.minimum(dist(tv[:, None])[:, 0], fvals.min(axis=1))
         return np.asarray(best)
 
     def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
         """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
 
-        The circumscribed and inscribed spheres bound the distance from below and above,
-        so only segments whose lower bound beats the best upper bound are solved exactly.
+        The circumscribed and inscribed spheres, and the ellipsoidal radius, bound the
+        distance from below and above, so only segments whose lower bound beats the best
+        upper bound are solved exactly.
         """
         a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
         if self.is_sphere:
@@ -292,6 +301,20 @@ class Ellipsoid:
         )
         lower = outer.segment_distance_mm(a, b)
         upper = inner.segment_distance_mm(a, b)
+        # Scaled-space bounds: with u the smallest ellipsoidal radius |D^-1 (x - c)| on the
+        # segment, r_min (u - 1) <= distance <= r_max (u - 1) (triangle inequality in the
+        # D^-1 norm), for segments outside the ellipsoid (u >= 1).
+        sa = (a - self.center_mm) / self.radii_mm
+        sab = (b - a) / self.radii_mm
+        t = np.clip(
+            -np.einsum("ni,ni->n", sa, sab) / np.maximum(np.einsum("ni,ni->n", sab, sab), 1e-300),
+            0.0,
+            1.0,
+        )
+        u = np.linalg.norm(sa + t[:, None] * sab, axis=1)
+        outside = u >= 1.0
+        lower = np.where(outside, np.maximum(lower, self.radii_mm.min() * (u - 1.0)), lower)
+        upper = np.where(outside, np.minimum(upper, self.radii_mm.max() * (u - 1.0)), upper)
         cand = np.flatnonzero(lower <= upper.min())
         d = self.segment_distance_mm(a[cand], b[cand])
         j = int(np.argmin(d))

@@ -103,6 +103,14 @@ def test_f_g_gradients_and_hessians_match_finite_differences(
             assert fine < coarse / 4.0
 
 
+def test_first_order_gradients_equal_the_jets(kin: SaroaKinematics, scene) -> None:
+    q = _valid_q(kin, scene, 40, 3)
+    fj, gj = kin.wrist_angle_jets(q)
+    gf, gg = kin.wrist_angle_gradients(q)
+    assert np.allclose(gf, fj.grad, rtol=1e-10, atol=1e-12)
+    assert np.allclose(gg, gj.grad, rtol=1e-10, atol=1e-12)
+
+
 def test_tip_jacobian_and_hessian_match_finite_differences(
     kin: SaroaKinematics, scene: AnalyticScene
 ) -> None:
