@@ -79,14 +79,12 @@ def main() -> None:
                 for i in range(len(COLUMNS))
             )
             print(f"{kind:10s}{cells}")
-        print(
-            f"win rate on psi_ave (joint < position): {wins}/{both} = {100 * wins / max(both, 1):.0f}%"
-        )
-        j, p = np.array(rows["joint"]), np.array(rows["position"])
+        rate = 100 * wins / max(both, 1)
+        print(f"win rate on psi_ave (joint < position): {wins}/{both} = {rate:.0f}%")
+        jv, pv = np.array(rows["joint"]), np.array(rows["position"])
         for i, (_, label) in enumerate(COLUMNS[:5]):
-            print(
-                f"    joint lower on {label:20s}: {100 * np.mean(j[:, i] < p[:, i]):5.1f}% of pairs"
-            )
+            share = 100 * np.mean(jv[:, i] < pv[:, i])
+            print(f"    joint lower on {label:20s}: {share:5.1f}% of pairs")
 
 
 if __name__ == "__main__":
