@@ -34,7 +34,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import Delaunay, cKDTree
 
 from planning import cspace
-from planning.kinematics import SaroaKinematics
+from planning.kinematics import IK_REASONS, IKStatus, SaroaKinematics
 from planning.scene import Scene
 from planning.validity import (
     INVALID_REASONS,
@@ -487,7 +487,11 @@ def _endpoint_check(
         return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
     if code:
         res = kin.ik(xv[None])
-        detail = kin.limit_violation(res.q5d_rad[0]) if code == Invalid.JOINT_LIMIT else ""
+        detail = (
+            kin.limit_violation(res.q5d_rad[0])
+            if code == Invalid.JOINT_LIMIT
+            else IK_REASONS[IKStatus(int(res.status[0]))]
+        )
         msg = f"{where}: {INVALID_REASONS[Invalid(code)]}" + (f" ({detail})" if detail else "")
         return PlanResult(unreachable, msg, planner)
     return np.asarray(kin.ik(xv[None]).q5d_rad[0, :3])

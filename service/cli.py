@@ -142,6 +142,37 @@ def plot(
         typer.echo(str(p))
 
 
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="output folder")] = Path("out"),
+) -> None:
+    """The main job on the embedded default: plan the bladder scene and draw it."""
+    from service.plots import write_figures
+
+    ctx = PlanningContext.open("bladder")
+    d = ctx.scene.export()
+    start = np.asarray(d["default_start_mm"], float)
+    goal = np.asarray(d["default_goal_mm"], float)
+    for kind in ("joint", "position"):
+        report = plan_between(ctx, start, goal, kind, 0)
+        res = report.result
+        typer.echo(
+            f"{kind}-space planner: {res.status.value}: {res.reason} "
+            f"(build {report.build_time_s * 1e3:.0f} ms, "
+            f"query {report.planning_time_s * 1e3:.1f} ms)"
+        )
+        if res.ok:
+            m = report.to_json(ctx)["metrics"]
+            typer.echo(
+                f"  psi_ave {m['psi_ave_deg']:.1f} deg, psi_max {m['psi_max_deg']:.1f} deg, "
+                f"max dpsi/ds {m['psi_rate_max_deg_per_mm']:.3f} deg/mm, joint range "
+                + ", ".join(f"{v:.1f}" for v in m["joint_range_deg"])
+                + " deg"
+            )
+    for p in write_figures(ctx, start, goal, out, 0):
+        typer.echo(f"wrote {p}")
+
+
 def main() -> None:
     """Console entry point."""
     try:
