@@ -1,0 +1,1 @@
+"""Hardware-in-loop tests: real SocketCAN vcan0 (user-mode Linux, or the host kernel)."""
