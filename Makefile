@@ -24,11 +24,19 @@ test: $(STAMP) hil-deps
 	$(VENV)/bin/mypy planning drivers safety service benchmarks
 	$(VENV)/bin/pytest
 
-## Debian packages the HIL tests need (user-mode Linux ships vcan; docker-compose validates the compose file).
+## Debian packages the HIL tests need: user-mode Linux ships vcan (this kernel has no AF_CAN);
+## gcc + libc6-dev build the small ptrace shim UML needs on AMX hosts (tests/hil/xstate_shim.c);
+## docker-compose validates docker-compose.yml.
+HIL_TOOLS := linux.uml insmod ip gcc docker-compose
 hil-deps:
-	@command -v linux.uml >/dev/null 2>&1 && command -v docker-compose >/dev/null 2>&1 && command -v insmod >/dev/null 2>&1 \
-	  || { if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq user-mode-linux kmod iproute2 docker-compose >/dev/null; \
-	       else echo "hil-deps: run as root to install user-mode-linux, kmod, iproute2, docker-compose"; fi; }
+	@missing=""; for t in $(HIL_TOOLS); do command -v $$t >/dev/null 2>&1 || missing="$$missing $$t"; done; \
+	  test -e /usr/include/stdio.h || missing="$$missing libc6-dev"; \
+	  if [ -n "$$missing" ]; then \
+	    if [ "$$(id -u)" = 0 ]; then echo "hil-deps: installing for:$$missing"; \
+	      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	        user-mode-linux kmod iproute2 gcc libc6-dev docker-compose >/dev/null; \
+	    else echo "hil-deps: missing$$missing; run as root to install them"; fi; \
+	  fi
 
 clean:
 	rm -rf $(VENV) build *.egg-info
