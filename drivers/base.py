@@ -113,9 +113,9 @@ class MeasuredState:
 
     ``t_s``: clock time (the driver's ``Clock``) at which the newest of the joint samples
     arrived; NaN if none has. ``q_rad``: (5,) positions from 0x6064, rad, NaN for a joint never
-    heard from. ``qd_rad_s``: (5,) velocities, rad/s, by finite difference of consecutive
-    samples over the SYNC period; ``qd_known`` is False (and the values 0) until every joint has
-    two samples. ``statusword``: (5,) last 0x6041 per joint, 0 if none. ``age_s``: (5,) time
+    heard from. ``qd_rad_s``: (5,) velocities, rad/s, by finite difference over the last four
+    samples, one SYNC period apart; ``qd_known`` is False (and the values 0) until every joint
+    has two samples. ``statusword``: (5,) last 0x6041 per joint, 0 if none. ``age_s``: (5,) time
     since each joint's last sample at the moment of the read, s, inf if never.
     """
 

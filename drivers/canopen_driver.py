@@ -382,6 +382,8 @@ class _NodeTrack:
     statusword: int | None = None
     q_rad: float = math.nan
     sample_sync: int = -1
+    sample_period: int = 0
+    history: deque[tuple[int, float]] = field(default_factory=lambda: deque(maxlen=5))
     qd_rad_s: float = 0.0
     qd_known: bool = False
     heartbeat_t_s: float | None = None
@@ -471,10 +473,17 @@ class DriveTracker:
                 LOG.warning("%s", self._emcy[-1].describe())
 
     def _on_tpdo(self, track: _NodeTrack, tpdo: cia402.Tpdo1, t_s: float) -> None:
+        """Velocity: TPDO1 answers every SYNC, so consecutive samples are one period apart
+        (however late the host reads them); a gap of 3 or more SYNCs since the previous sample
+        counts as lost samples. Finite difference over the last 4 periods."""
         q_rad = track.scale.counts_to_rad(tpdo.position_actual_counts)
-        if track.sample_sync >= 0 and self._sync_count > track.sample_sync:
-            dt_s = (self._sync_count - track.sample_sync) * self._sync_period_s
-            track.qd_rad_s = (q_rad - track.q_rad) / dt_s
+        if track.sample_sync >= 0:
+            gap = self._sync_count - track.sample_sync
+            track.sample_period += gap if gap >= 3 else 1
+        track.history.append((track.sample_period, q_rad))
+        if len(track.history) >= 2:
+            (p0, q0), (p1, q1) = track.history[0], track.history[-1]
+            track.qd_rad_s = (q1 - q0) / ((p1 - p0) * self._sync_period_s)
             track.qd_known = True
         track.q_rad = q_rad
         track.position_counts = tpdo.position_actual_counts
@@ -506,6 +515,7 @@ class DriveTracker:
                 t.statusword = None
                 t.position_counts = None
                 t.sample_sync = -1
+                t.history.clear()
                 t.qd_known = False
                 t.qd_rad_s = 0.0
 
@@ -678,8 +688,10 @@ class CanopenArmDriver(ArmDriver):
     """CiA 402 CSP driver for the five Saroa joints over a python-can bus.
 
     ``bus`` is any python-can bus (``socketcan``, ``virtual``, ...); the driver shuts it down
-    only if ``owns_bus`` (as ``open()`` arranges). ``clock`` times every receive and age.
-    ``sync_source`` defaults to ``default_sync_source(bus)``.
+    only if ``owns_bus`` (as ``open()`` arranges). ``clock`` stamps every received frame and
+    measures every age (heartbeat, feedback, watchdog); the timeouts of the blocking calls
+    (``enable``, ``disable``, SDO) are real time. ``sync_source`` defaults to
+    ``default_sync_source(bus)``.
     """
 
     def __init__(
@@ -798,7 +810,7 @@ class CanopenArmDriver(ArmDriver):
         if not (math.isfinite(timeout_s) and timeout_s > 0):
             raise InvalidInputError(f"enable timeout_s {timeout_s} must be finite and > 0")
         self.start()
-        t0 = self.clock.monotonic()
+        t0 = time.monotonic()
         deadline = t0 + timeout_s
         with self._lock:
             self._watchdog_reason = ""
@@ -822,7 +834,7 @@ class CanopenArmDriver(ArmDriver):
                     self._lifecycle = Lifecycle.ACTIVE
             if not pending:
                 break
-            if self.clock.monotonic() >= deadline:
+            if time.monotonic() >= deadline:
                 node_id, sw, state = pending[0]
                 with self._lock:
                     self._command.controlwords = [cia402.CW_SHUTDOWN] * N_JOINTS
@@ -833,15 +845,19 @@ class CanopenArmDriver(ArmDriver):
         return CommandResult(
             CommandStatus.OK,
             f"nodes {_ids(self.config.node_ids)} OPERATION ENABLED after "
-            f"{self.clock.monotonic() - t0:.3f} s",
+            f"{time.monotonic() - t0:.3f} s",
         )
 
     def disable(self, *, timeout_s: float = 1.0) -> CommandResult:
         self._check_open()
         if self._lifecycle is Lifecycle.UNCONFIGURED:
             return CommandResult(CommandStatus.REJECTED, "communication not started")
+        return self._disable(timeout_s)
+
+    def _disable(self, timeout_s: float) -> CommandResult:
+        """'Shutdown' (transitions 6, 8) to every drive; from QUICK STOP ACTIVE, 'disable
+        voltage' (12), the only way out of it. Waits for no drive to have power on."""
         with self._lock:
-            self._command.controlwords = [cia402.CW_SHUTDOWN] * N_JOINTS
             self._lifecycle = Lifecycle.INACTIVE
         powered = (
             Cia402State.SWITCHED_ON,
@@ -850,16 +866,24 @@ class CanopenArmDriver(ArmDriver):
             Cia402State.FAULT_REACTION_ACTIVE,
             Cia402State.UNKNOWN,
         )
-        deadline = self.clock.monotonic() + timeout_s
+        deadline = time.monotonic() + timeout_s
         while True:
+            snapshot = self._tracker.snapshot()
+            with self._lock:
+                self._command.controlwords = [
+                    cia402.CW_DISABLE_VOLTAGE
+                    if _state(sw) is Cia402State.QUICK_STOP_ACTIVE
+                    else cia402.CW_SHUTDOWN
+                    for sw, _ in snapshot
+                ]
             left = [
                 (n, sw)
-                for n, (sw, _) in zip(self.config.node_ids, self._tracker.snapshot(), strict=True)
+                for n, (sw, _) in zip(self.config.node_ids, snapshot, strict=True)
                 if _state(sw) in powered
             ]
             if not left:
-                return CommandResult(CommandStatus.OK, "all drives disabled (shutdown)")
-            if self.clock.monotonic() >= deadline:
+                return CommandResult(CommandStatus.OK, "all drives disabled (power stage off)")
+            if time.monotonic() >= deadline:
                 return CommandResult(
                     CommandStatus.TIMEOUT,
                     "; ".join(
@@ -1026,10 +1050,9 @@ class CanopenArmDriver(ArmDriver):
     def _shutdown(self) -> None:
         try:
             if self._lifecycle in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
-                with self._lock:
-                    self._command.controlwords = [cia402.CW_SHUTDOWN] * N_JOINTS
-                    self._lifecycle = Lifecycle.INACTIVE
-                time.sleep(3 * self.config.sync_period_s)  # let a few RPDOs carry it out
+                result = self._disable(timeout_s=0.25)
+                if not result.ok:
+                    LOG.warning("shutdown: %s", result.reason)
                 self._sync_source.stop()
                 for n in self.config.node_ids:  # PDOs stop; SDO stays available
                     self._send(

@@ -268,6 +268,8 @@ _EMCY = struct.Struct("<HB5s")
 
 EMCY_NO_ERROR = 0x0000
 """EMCY error code 'error reset or no error': the drive reports its errors cleared."""
+EMCY_COMMUNICATION = 0x8100
+"""EMCY error code 'communication, generic' (CiA 301); the sim uses it for SYNC loss."""
 EMCY_HEARTBEAT = 0x8130
 """EMCY error code 'life guard error or heartbeat error' (CiA 301)."""
 EMCY_FOLLOWING_ERROR = 0x8611

@@ -6,16 +6,17 @@ EMCY, and SDO through a ``canopen.LocalNode`` (the real SDO server code) whose o
 dictionary holds the objects the host configures.
 
 Servo model, per joint: the latched target (0x607A) drives a reference limited in velocity
-and acceleration, a first-order lag (time constant ``lag_tau_s``) closed on the encoder moves
-the joint, and the encoder quantises to counts. Following error (0x6065 window for 0x6066 ms)
-sets statusword bit 13 and faults (EMCY 0x8611). Quick stop ramps down at 0x6085, then stays in
-QUICK STOP ACTIVE (0x605A = 5..8) or goes to SWITCH ON DISABLED (1..4). The host-heartbeat
-consumer (0x1016) quick-stops an enabled drive when the host heartbeat is missing for longer
-than the consumer time (EMCY 0x8130).
+and acceleration, a first-order lag (time constant ``lag_tau_s``, speed bounded at twice the
+velocity limit) closed on the encoder moves the joint, and the encoder quantises to counts.
+Following error (0x6065 window for 0x6066 ms) sets statusword bit 13 and faults (EMCY 0x8611).
+Quick stop ramps down at 0x6085, then stays in QUICK STOP ACTIVE (0x605A = 5..8) or goes to
+SWITCH ON DISABLED (1..4). The host-heartbeat consumer (0x1016) quick-stops an enabled drive
+when the host heartbeat is missing for longer than the consumer time (EMCY 0x8130).
 
 Time: the simulation advances on each SYNC by a deterministic step (the nominal period, from
-``sync_period_s`` or 0x60C2, else the measured SYNC interval). When SYNC stops, ``tick`` keeps
-the drives' own loops running from the clock ("free-run"), so a dead host still ends at rest.
+``sync_period_s`` or 0x60C2, else the measured SYNC interval). When SYNC stops, enabled drives
+quick-stop (SYNC loss, EMCY 0x8100) and ``tick`` keeps their own loops running from the clock
+("free-run"), so a dead host still ends at rest.
 Drive it frame by frame (``handle`` + ``tick``, or ``poll``) for deterministic tests, or with
 its own thread (``start``). ``main`` runs it as a process on any python-can interface.
 """
@@ -57,6 +58,10 @@ DEFAULT_QD_MAX_RAD_S: tuple[float, ...] = tuple(np.radians([20.0, 20.0, 20.0, 30
 """Saroa velocity limits (planning/data/saroa.toml), rad/s."""
 DEFAULT_QDD_MAX_RAD_S2: tuple[float, ...] = tuple(np.radians([40.0, 40.0, 40.0, 60.0, 60.0]))
 """Saroa acceleration limits, rad/s^2."""
+
+ACTUATOR_SPEED_FACTOR = 2.0
+"""The motor's top speed as a multiple of the joint's velocity limit: bounds the lag stage, so
+a jump in the loop (an encoder slip) is corrected at a finite speed, as on a real axis."""
 
 _POWERED = (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE, S.FAULT_REACTION_ACTIVE)
 _SDO_ABORT_VALUE_RANGE = 0x06090030
@@ -222,6 +227,18 @@ class SimDrive:
             self.host_heartbeat_s = now_s
             self.host_heartbeat_lost = False
 
+    def on_sync_lost(self) -> list[Frame]:
+        """SYNC stopped: a CSP drive cannot follow; abort connection (0x6007 = 3), quick stop."""
+        if self.state is not S.OPERATION_ENABLED or self.nmt_state is not NmtState.OPERATIONAL:
+            return []
+        self._take(Command.QUICK_STOP)
+        return [
+            self._emcy(
+                cia402.EMCY_COMMUNICATION,
+                cia402.ERROR_REGISTER_GENERIC | cia402.ERROR_REGISTER_COMMUNICATION,
+            )
+        ]
+
     def check_consumer(self, now_s: float) -> list[Frame]:
         """Heartbeat consumer: monitoring starts at the first heartbeat (CiA 301)."""
         if (
@@ -269,11 +286,14 @@ class SimDrive:
         frames: list[Frame] = []
         previous, self.controlword = self.controlword, rpdo.controlword
         before = self.state
+        # Transition 16 (resume from QUICK STOP ACTIVE) needs option 5..8 and a *new* enable
+        # command: a quick stop the drive took itself (host heartbeat lost) is not undone by
+        # the host's cyclic 0x000F that was already being sent.
+        resume = 5 <= self.quick_stop_option <= 8 and (
+            cia402.decode_controlword(previous) is not Command.ENABLE_OPERATION
+        )
         state, taken = cia402.apply_controlword(
-            before,
-            rpdo.controlword,
-            previous,
-            quick_stop_resume=5 <= self.quick_stop_option <= 8,
+            before, rpdo.controlword, previous, quick_stop_resume=resume
         )
         if self.sto and 2 in taken:
             state, taken = before, ()  # safe torque off: the power stage cannot be enabled
@@ -310,7 +330,9 @@ class SimDrive:
             return frames
         if not self.stuck:
             q_fb = self.q_true_rad + self.encoder_offset_counts / self.scale.counts_per_rad
-            self.q_true_rad += (self.ref_rad - q_fb) * (1.0 - math.exp(-dt_s / self.lag_tau_s))
+            dq = (self.ref_rad - q_fb) * (1.0 - math.exp(-dt_s / self.lag_tau_s))
+            dq_max = ACTUATOR_SPEED_FACTOR * self.qd_max_rad_s * dt_s
+            self.q_true_rad += min(max(dq, -dq_max), dq_max)
         if self.state is S.OPERATION_ENABLED:
             frames += self._check_following_error(dt_s)
         elif self.ref_v_rad_s == 0.0:
@@ -324,12 +346,15 @@ class SimDrive:
         return frames
 
     def _track(self, dt_s: float) -> None:
-        """Reference toward the demand: feed-forward of the demand's rate plus a correction
-        that can still stop at the demand (sqrt(2 a e)), limited in velocity and acceleration."""
+        """Reference toward the demand: feed-forward of the demand's rate plus a correction no
+        faster than what can still brake to the demand at ``a_max`` in discrete steps,
+        ``v = -a dt / 2 + sqrt((a dt / 2)^2 + 2 a |e|)``; limited in velocity and acceleration."""
         v_max, a_max = self.qd_max_rad_s, self.qdd_max_rad_s2
         v_ff = (self.demand_rad - self.prev_demand_rad) / dt_s
         e = self.demand_rad - (self.ref_rad + v_ff * dt_s)
-        v_corr = math.copysign(min(abs(e) / dt_s, math.sqrt(2.0 * a_max * abs(e))), e)
+        half = 0.5 * a_max * dt_s
+        v_brake = -half + math.sqrt(half * half + 2.0 * a_max * abs(e))
+        v_corr = math.copysign(min(abs(e) / dt_s, v_brake), e)
         v_want = v_ff + v_corr
         v_des = min(max(v_want, -v_max), v_max)
         v = min(max(v_des, self.ref_v_rad_s - a_max * dt_s), self.ref_v_rad_s + a_max * dt_s)
@@ -529,7 +554,9 @@ class SimArm:
     ``q0_rad``, ``qd_max_rad_s``, ``qdd_max_rad_s2`` and ``quick_stop_decel_rad_s2`` are (n,)
     per joint (rad, rad/s, rad/s^2); the defaults are the Saroa limits and twice the
     acceleration limits. ``sync_period_s`` fixes the step per SYNC (else 0x60C2, else
-    measured). ``seed`` makes probabilistic frame drops reproducible.
+    measured). No SYNC for ``sync_loss_timeout_s`` quick-stops enabled drives (abort
+    connection, 0x6007 = 3; EMCY 0x8100): real drives are stricter (a few periods), this allows
+    for Python hosts. ``seed`` makes probabilistic frame drops reproducible.
     """
 
     def __init__(
@@ -548,6 +575,7 @@ class SimArm:
         quick_stop_option: int = 6,
         heartbeat_ms: int = 100,
         sync_period_s: float | None = None,
+        sync_loss_timeout_s: float = 0.05,
         clock: Clock | None = None,
         seed: int = 0,
         owns_bus: bool = False,
@@ -566,8 +594,12 @@ class SimArm:
         scale_list = list(scales) if scales is not None else [cia402.PositionScale()] * n
         if len(scale_list) != n:
             raise InvalidInputError(f"scales has {len(scale_list)} entries, need {n}")
-        if sync_period_s is not None and not (math.isfinite(sync_period_s) and sync_period_s > 0):
-            raise InvalidInputError(f"sync_period_s {sync_period_s} must be finite and > 0")
+        for name, value in (
+            ("sync_period_s", sync_period_s),
+            ("sync_loss_timeout_s", sync_loss_timeout_s),
+        ):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise InvalidInputError(f"{name} {value} must be finite and > 0")
         self.bus = bus
         self._owns_bus = owns_bus
         self.clock: Clock = clock if clock is not None else MonotonicClock()
@@ -594,6 +626,8 @@ class SimArm:
         self._delayed: deque[_Delayed] = deque()
         self._last_sync_s: float | None = None
         self._last_step_s: float | None = None
+        self._sync_lost = False
+        self.sync_loss_timeout_s = sync_loss_timeout_s
         self.sync_count = 0
         self.tx_errors = 0
         self.rx_errors = 0
@@ -691,6 +725,7 @@ class SimArm:
             dt = min(max(now - self._last_sync_s, 0.0), 0.1)
         self._last_sync_s = now
         self._last_step_s = now
+        self._sync_lost = False
         self.sync_count += 1
         for d in self.drives:
             self._emit_all(d, d.on_sync(dt), now)
@@ -709,10 +744,14 @@ class SimArm:
                 self._send(f.cob_id, f.data)
 
     def _free_run(self, now: float) -> None:
-        if self._last_step_s is None:
+        if self._last_step_s is None or self._last_sync_s is None:
             return
+        if not self._sync_lost and now - self._last_sync_s > self.sync_loss_timeout_s:
+            self._sync_lost = True
+            for d in self.drives:
+                self._emit_all(d, d.on_sync_lost(), now)
         period = self._nominal_period_s() or 0.004
-        if now - self._last_step_s <= 5 * period:
+        if now - self._last_step_s <= max(5 * period, self.sync_loss_timeout_s):
             return
         steps = min(int((now - self._last_step_s) / period), 100_000)
         for d in self.drives:
@@ -967,19 +1006,23 @@ def main(argv: list[str] | None = None) -> int:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         done.set()
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_signal)
-    with arm:
-        arm.start()
-        LOG.info("sim arm: nodes %s on %s %s", args.nodes, args.interface, args.channel)
-        with contextlib.suppress(KeyboardInterrupt):
-            done.wait(args.duration_s)
-        LOG.info(
-            "sim arm: %d SYNCs, states %s, q_rad %s",
-            arm.sync_count,
-            [s.value for s in arm.states],
-            np.round(arm.true_q_rad, 4).tolist(),
-        )
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, on_signal) if in_main else None
+    try:
+        with arm:
+            arm.start()
+            LOG.info("sim arm: nodes %s on %s %s", args.nodes, args.interface, args.channel)
+            with contextlib.suppress(KeyboardInterrupt):
+                done.wait(args.duration_s)
+            LOG.info(
+                "sim arm: %d SYNCs, states %s, q_rad %s",
+                arm.sync_count,
+                [s.value for s in arm.states],
+                np.round(arm.true_q_rad, 4).tolist(),
+            )
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

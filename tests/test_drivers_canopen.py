@@ -66,7 +66,7 @@ def feed_all(t: DriveTracker, t_s: float, counts: int = 0, statusword: int = 0x0
         t.on_frame(cia402.heartbeat_cob_id(n), b"\x05", t_s)
 
 
-# --- config ----------------------------------------------------------------------------------
+# --- config --------------------------------------------------------------------------------------
 
 
 def test_config_refuses_1khz_on_1mbit() -> None:
@@ -216,6 +216,23 @@ def test_tracker_measured_state_positions_velocity_and_age() -> None:
         state.q_rad[0] = 1.0  # read-only
 
 
+def test_tracker_velocity_ignores_read_jitter_and_counts_lost_samples() -> None:
+    t = tracker()
+    step_rad = 0.001  # per 4 ms period: 0.25 rad/s
+
+    def sample(i: int, syncs_before: int) -> None:
+        for _ in range(syncs_before):
+            t.note_sync(0.0)
+        t.on_frame(0x181, cia402.encode_tpdo1(SCALE.rad_to_counts(i * step_rad), 0x0637), 0.0)
+
+    for i, syncs in enumerate([1, 1, 0, 2, 1, 2, 0]):  # read late / early by a cycle
+        sample(i, syncs)
+        if i:
+            assert t._nodes[0].qd_rad_s == pytest.approx(0.25, rel=1e-3)
+    sample(12, 6)  # samples 7..11 lost: a gap of 6 SYNCs
+    assert t._nodes[0].qd_rad_s == pytest.approx(0.25, rel=1e-3)
+
+
 def test_tracker_rejects_malformed_payloads() -> None:
     t = tracker()
     with pytest.raises(InvalidInputError, match="TPDO1 payload length 2"):
@@ -226,7 +243,7 @@ def test_tracker_rejects_malformed_payloads() -> None:
     assert t.measured_state(0.0).status is FeedbackStatus.NO_FEEDBACK
 
 
-# --- driver without drives ------------------------------------------------------------------------
+# --- driver without drives -----------------------------------------------------------------------
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ int32 = st.integers(cia402.INT32_MIN, cia402.INT32_MAX)
 uint16 = st.integers(0, 0xFFFF)
 node_ids = st.integers(1, 127)
 
-# --- golden frames ---------------------------------------------------------------------------
+# --- golden frames -------------------------------------------------------------------------------
 
 
 def test_rpdo1_golden_node3() -> None:
@@ -81,7 +81,7 @@ def test_classify_cob_id(cob_id: int, expected: tuple[FrameKind, int]) -> None:
     assert cia402.classify_cob_id(cob_id) == expected
 
 
-# --- bad input names quantity, value and limit --------------------------------------------------
+# --- bad input names quantity, value and limit ---------------------------------------------------
 
 
 def test_encode_rejects_out_of_range_with_numbers() -> None:
@@ -103,7 +103,7 @@ def test_encode_rejects_out_of_range_with_numbers() -> None:
         cia402.decode_nmt(b"\x03\x01")
 
 
-# --- property tests: round trips ------------------------------------------------------------------
+# --- property tests: round trips -----------------------------------------------------------------
 
 
 @given(int32, uint16)
@@ -138,7 +138,7 @@ def test_cob_ids_classify_back(node_id: int) -> None:
         assert cia402.classify_cob_id(make(node_id)) == (kind, node_id)
 
 
-# --- statusword / controlword / transition table --------------------------------------------------
+# --- statusword / controlword / transition table -------------------------------------------------
 
 
 @pytest.mark.parametrize(
