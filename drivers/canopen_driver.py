@@ -97,6 +97,9 @@ class CanopenConfig:
     configure_sdo: bool = True
     configure_pdo_mapping: bool = True
     sdo_timeout_s: float = 0.3
+    boot_timeout_s: float = 2.0
+    """How long ``start()`` keeps asking a node that does not answer its first SDO (drives
+    often boot slower than the host)."""
     emcy_history: int = 64
 
     def __post_init__(self) -> None:
@@ -125,6 +128,8 @@ class CanopenConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InvalidInputError(f"{name} {value} must be finite and > 0")
+        if not (math.isfinite(self.boot_timeout_s) and self.boot_timeout_s >= 0):
+            raise InvalidInputError(f"boot_timeout_s {self.boot_timeout_s} must be finite, >= 0")
         for name, value, limit in (
             ("heartbeat_producer_ms", self.heartbeat_producer_ms, cia402.UINT16_MAX),
             ("host_heartbeat_consumer_ms", self.host_heartbeat_consumer_ms, cia402.UINT16_MAX),
@@ -778,7 +783,9 @@ class CanopenArmDriver(ArmDriver):
             self._send_nmt(NmtCommand.ENTER_PRE_OPERATIONAL, n)
         if self.config.configure_sdo:
             for joint, n in enumerate(self.config.node_ids):
-                for w in sdo_configuration(self.config, joint):
+                writes = sdo_configuration(self.config, joint)
+                self._sdo_write(n, writes[0], wait_s=self.config.boot_timeout_s)
+                for w in writes[1:]:
                     self._sdo_write(n, w)
         for n in self.config.node_ids:
             self._send_nmt(NmtCommand.START, n)
@@ -792,13 +799,18 @@ class CanopenArmDriver(ArmDriver):
             f"{self._sync_source.description}; {self.config.bus_load.describe()}",
         )
 
-    def _sdo_write(self, node_id: int, w: SdoWrite) -> None:
-        try:
-            self._sdo_nodes[node_id].sdo.download(w.index, w.subindex, w.data)
-        except canopen.SdoAbortedError as exc:
-            raise SdoError(node_id, w.index, w.subindex, f"{w.what}: aborted, {exc}") from exc
-        except (canopen.SdoCommunicationError, can.CanError) as exc:
-            raise SdoError(node_id, w.index, w.subindex, f"{w.what}: {exc}") from exc
+    def _sdo_write(self, node_id: int, w: SdoWrite, *, wait_s: float = 0.0) -> None:
+        """One SDO download; a node that does not answer is asked again for ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                self._sdo_nodes[node_id].sdo.download(w.index, w.subindex, w.data)
+                return
+            except canopen.SdoAbortedError as exc:
+                raise SdoError(node_id, w.index, w.subindex, f"{w.what}: aborted, {exc}") from exc
+            except (canopen.SdoCommunicationError, can.CanError) as exc:
+                if time.monotonic() >= deadline:
+                    raise SdoError(node_id, w.index, w.subindex, f"{w.what}: {exc}") from exc
 
     def _send_nmt(self, command: NmtCommand, node_id: int) -> None:
         self._send(cia402.NMT_COB_ID, cia402.encode_nmt(command, node_id), raise_errors=True)

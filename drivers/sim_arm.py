@@ -811,9 +811,10 @@ class SimArm:
         self._thread.start()
 
     def _run(self) -> None:
+        timeout_s: float = 0.001
         while not self._stop.is_set():
             try:
-                msg = self.bus.recv(timeout=0.001)
+                msg = self.bus.recv(timeout=timeout_s)
             except Exception:
                 self.rx_errors += 1
                 LOG.exception("sim arm: receive failed")
@@ -821,6 +822,9 @@ class SimArm:
                 continue
             if msg is not None:
                 self.handle(msg)
+                timeout_s = 0.0  # drain what queued up before judging time (SYNC loss)
+                continue
+            timeout_s = 0.001
             self.tick()
 
     def stop(self) -> None:

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
+from can.interfaces import virtual
 
 from drivers import cia402
 from drivers.base import (
@@ -228,9 +229,9 @@ def test_tracker_velocity_ignores_read_jitter_and_counts_lost_samples() -> None:
     for i, syncs in enumerate([1, 1, 0, 2, 1, 2, 0]):  # read late / early by a cycle
         sample(i, syncs)
         if i:
-            assert t._nodes[0].qd_rad_s == pytest.approx(0.25, rel=1e-3)
+            assert t.measured_state(0.0).qd_rad_s[0] == pytest.approx(0.25, rel=1e-3)
     sample(12, 6)  # samples 7..11 lost: a gap of 6 SYNCs
-    assert t._nodes[0].qd_rad_s == pytest.approx(0.25, rel=1e-3)
+    assert t.measured_state(0.0).qd_rad_s[0] == pytest.approx(0.25, rel=1e-3)
 
 
 def test_tracker_rejects_malformed_payloads() -> None:
@@ -249,7 +250,9 @@ def test_tracker_rejects_malformed_payloads() -> None:
 @pytest.fixture
 def bare_driver() -> Iterator[CanopenArmDriver]:
     bus = can.Bus(interface="virtual", channel=channel())
-    drv = CanopenArmDriver(bus, CanopenConfig(sdo_timeout_s=0.05), clock=ManualClock(10.0))
+    drv = CanopenArmDriver(
+        bus, CanopenConfig(sdo_timeout_s=0.05, boot_timeout_s=0.1), clock=ManualClock(10.0)
+    )
     yield drv
     drv.shutdown()
     bus.shutdown()
@@ -294,8 +297,10 @@ def test_receive_path_never_raises(bare_driver: CanopenArmDriver) -> None:
 
 
 def test_start_without_drives_names_node_and_object(bare_driver: CanopenArmDriver) -> None:
+    t0 = time.monotonic()
     with pytest.raises(SdoError, match=r"node 1: SDO write 0x6060:00 failed: mode CSP"):
         bare_driver.start()
+    assert time.monotonic() - t0 >= 0.1  # kept asking for boot_timeout_s
 
 
 def test_shutdown_is_idempotent_and_closes() -> None:
@@ -313,10 +318,10 @@ def test_shutdown_is_idempotent_and_closes() -> None:
 
 
 def test_owned_bus_is_shut_down_with_the_driver() -> None:
-    with CanopenArmDriver.open(interface="virtual", channel=channel()) as drv:
-        bus = drv._bus
-    with pytest.raises(can.CanOperationError):
-        bus.send(can.Message(arbitration_id=0x80, is_extended_id=False))
+    ch = channel()
+    with CanopenArmDriver.open(interface="virtual", channel=ch):
+        assert ch in virtual.channels
+    assert ch not in virtual.channels  # its only bus was shut down
 
 
 def test_missing_socketcan_channel_is_a_clear_error() -> None:

@@ -487,6 +487,14 @@ def test_safe_torque_off_blocks_enable(master: Master) -> None:
     assert master.state(1) is S.OPERATION_ENABLED
 
 
+def test_malformed_frames_are_counted_not_fatal(master: Master) -> None:
+    master.nmt(NmtCommand.START)
+    master.send(0x201, b"\x01\x02")  # RPDO1 of 2 bytes
+    master.send(0x000, b"\x07\x00")  # unknown NMT command
+    assert 1 in master.cycle()
+    assert master.sim.rx_errors == 2
+
+
 # --- SDO server ----------------------------------------------------------------------------------
 
 
