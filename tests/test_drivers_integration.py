@@ -300,6 +300,15 @@ def test_enable_timeout_names_node_statusword_and_timeout(make_rig: Callable[...
     )
 
 
+def test_enable_timeout_for_a_drive_never_heard_from(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(configure_sdo=False)  # SDO would already fail, naming the node
+    rig.sim.silence(5)
+    with pytest.raises(
+        EnableTimeoutError, match=r"node 5 .* 0\.200 s: last statusword \(0x6041\) none"
+    ):
+        rig.driver.enable(timeout_s=0.2)
+
+
 def test_malformed_frames_do_not_stop_the_receive_path(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig()
     rig.driver.enable()
