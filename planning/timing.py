@@ -1,0 +1,992 @@
+"""Time parameterisation of a planned five-joint path: TOPPRA, tapered ends, verified samples.
+
+Pure: no clocks, no I/O, no printing. One entry point, :func:`time_parameterize`, turns the
+dense path of a plan (``PlanResult.q_rad``, (M, 5) rad) into a :class:`Trajectory` sampled at
+the control period, or into a non-success :class:`Trajectory` with a reason. It never returns
+None; out-of-range *parameters* (scalings, period, tip speed, gridpoints) raise ``ValueError``
+naming the quantity, the value and the limit, while bad *path data* gives
+``TimingStatus.INVALID_INPUT``.
+
+What is done, and why (FIELD-NOTES "TOPPRA 0.6.10"):
+
+* **Path.** Samples closer than ``DUPLICATE_TOL_RAD`` (5-D Euclidean, along the path) to the
+  last kept one are dropped; the last sample (the goal) is always kept. The rest get a
+  ``not-a-knot`` cubic spline (C2) over their chord length normalised to ``sigma`` in [0, 1]
+  (so TOPPRA's absolute tolerances, e.g. ``TINY = 1e-8`` on ``sigma-dot^2``, mean the same for
+  a 1e-5 rad and a 2 rad path). TOPPRA never sees a polyline. The samples must resolve the
+  path: a spline through every other sample must pass within ``path_tolerance_rad`` of the
+  samples it skips (about 1e-6 rad on the planner's paths), else the path is kinked or too
+  sparse for a faithful spline (the planner checked its samples, not our spline):
+  ``INVALID_INPUT``.
+* **Short paths.** Chord length exactly 0 (every sample the same point: start == goal) is a
+  trivial ``SUCCESS``: one sample at ``t = 0`` at rest, ``duration_s = 0``. Any other length
+  below ``min_length_rad`` (1e-6 rad, below encoder resolution) is ``PATH_TOO_SHORT`` with
+  empty arrays: nothing worth moving, and TOPPRA is ill-conditioned there.
+* **Constraints** (on ``x = sigma-dot^2``, ``u = sigma-ddot``):
+
+  - joint acceleration, all five joints, scaled: custom ``LinearConstraint`` s in TOPPRA's
+    canonical form imposed at both ends of each stage (toppra's ``Interpolation``
+    discretisation), at its quarter points and at every spline knot inside it (``q''`` of a
+    cubic spline is piecewise linear, extreme at the knots). Interpolation alone overshot by
+    1-3 % between gridpoints on the bladder path at 100 stages;
+  - joint velocity and tip speed, as an upper bound on ``x`` (a ``LinearConstraint`` returning
+    only ``xbound``): ``x <= min_j (qd_max_j / |q_j'|)^2`` and ``x <= (v_tip / |dx/dsigma|)^2``,
+    ``|dx/dt| = |dx/dsigma| sigma-dot``, ``dx/dsigma = J_tip(q) q'`` a central difference of the
+    tip function along ``q'`` (or the derivative of a spline through given tip samples). Each
+    gridpoint takes the bound's minimum over ``BOUND_SUBSAMPLES`` points of both adjacent
+    stages; as ``x`` is linear on a stage, the bound then holds along it (the bladder path's
+    ``|dx/dsigma|`` varies 20-fold; pointwise bounds overshot the tip speed by 14 %);
+  - the end ramps (below).
+
+* **Tapered ends.** TOPPRA has no jerk limit: its profile starts and stops with a step to full
+  acceleration. Each end of the path gets a smooth ramp: the path speed is capped by a
+  quintic smoothstep ``sigma-dot = v_c (10 tau^3 - 15 tau^4 + 6 tau^5)``, ``tau = t / T_r``,
+  whose acceleration and jerk are 0 at rest and at ``v_c``. ``v_c`` is the largest speed the
+  velocity-type bounds allow all along the ramp, ``T_r = max(ramp_time_s, 1.875 v_c / (0.8
+  a_rest))`` keeps the peak path acceleration within 80 % of what the joint limits allow at
+  rest; ramps that would overlap share the speed at which they meet. The ramps get
+  ``RAMP_GRIDPOINTS`` equal-time stages; with piecewise-constant acceleration the first and last
+  control periods carry about 3 % of the ramp's peak. What TOPPRA does between the ramps is
+  time-optimal and not jerk-limited: where it switches between accelerating and braking, or
+  reaches a velocity bound, the acceleration steps (up to the full span between the limits).
+* **Parametrisation.** TOPPRA (seidel solver) gives ``sigma-dot`` at the gridpoints; between
+  them we use the constant-acceleration model of ``ParametrizeConstAccel`` (evaluated here,
+  vectorised), not the spline output that overshoots. The duration is rounded *up* to a whole
+  number of control periods by a uniform time dilation (``qd`` scales by ``1/k``, ``qdd`` by
+  ``1/k^2``, ``k >= 1``: limits keep holding), so the samples are exactly ``t = 0, T_c, ...,
+  T`` and the last is the end of the path, at rest.
+* **Infeasible.** When TOPPRA fails (its ``compute_trajectory`` would return None), we retry
+  with 2x, then 4x the gridpoints; then ``INFEASIBLE`` with TOPPRA's return code.
+* **Verification.** Every sample is checked against the *user-scaled* limits: positions
+  (an overshoot of at most ``POSITION_CLIP_RAD`` between samples that touch a limit is clipped
+  onto it), ``|qd|``, ``|qdd|``, tip speed (relative tolerance ``RATIO_TOL``).
+  TOPPRA runs on limits ``SOLVER_MARGIN`` below those. If a sample still breaks a rate limit,
+  that joint's limit (or the tip limit) is tightened by ``min(0.97, 0.99 / ratio)`` and TOPPRA
+  rerun, ``max_attempts`` runs at most; then ``VERIFY_FAILED`` naming joint, value, limit and
+  time. A position-limit breach cannot be cured by retiming and fails at once.
+
+Performance (2-core development machine, shared with other jobs): the paper scenes' default
+paths (about 300 and 75 samples; 10.1 and 9.9 s at the default 20 mm/s tip speed) take about
+5.8 and 5.4 ms per call (median), 4.8 and 4.2 ms with the tip limit off (4.2 and 2.8 s); each
+passes verification on its first TOPPRA run at the default 100 stages. Longer trajectories
+cost more in sampling and verification (about 15 ms at 20-100 s). The one-off ``import
+toppra`` takes about 1 s (it imports matplotlib); :func:`preload` does it ahead of time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import CubicSpline
+
+from planning.kinematics import SaroaKinematics
+from planning.robot import JOINT_NAMES, RobotDescription
+
+FloatArray = NDArray[np.float64]
+TipFunction = Callable[[FloatArray], FloatArray]
+TipSource = SaroaKinematics | TipFunction | ArrayLike
+
+CONTROL_PERIOD_S = 0.004
+"""Default control period, s (250 Hz, the CiA 402 cyclic-synchronous-position cycle)."""
+
+TIP_SPEED_MAX_MM_S = 20.0
+"""Default limit on the forceps tip speed inside the body, mm/s.
+
+A project choice, not a standard's value. A holder arm repositions the instrument while the
+surgeon watches the endoscope image; at 20 mm/s the paper scenes' default moves (about 190 mm
+of tip travel) take about 10 s, slow enough to follow on screen and to stop: a 0.25 s human
+reaction covers 5 mm, the order of the planner's 3 mm organ margin. It is an order of magnitude
+below the 250 mm/s "reduced speed" of ISO 10218-1 for industrial robots near people, which
+is no guide for an instrument inside a patient. Configurable per call
+(``tip_speed_max_mm_s``); ``velocity_scaling`` scales it together with the joint velocities.
+"""
+
+DEFAULT_GRIDPOINTS = 100
+"""Uniform TOPPRA stages along the path (the ramps add ``2 * RAMP_GRIDPOINTS``)."""
+RAMP_GRIDPOINTS = 16
+"""Stages per end ramp, equally spaced in the ramp's time (the first step is ~4 % of its peak)."""
+RAMP_TIME_S = 0.3
+"""Default shortest duration of the smooth start and stop ramps, s."""
+RAMP_ACCEL_FRACTION = 0.8
+"""A ramp's peak path acceleration is at most this fraction of what the limits allow at rest."""
+STAGE_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)
+"""Fractions of each stage where joint accelerations are imposed (plus the spline knots)."""
+BOUND_SUBSAMPLES = 4
+"""Points per stage at which the joint-velocity and tip-speed bounds are evaluated."""
+_PEAK_OVER_MEAN = 1.875  # peak / mean acceleration of the quintic speed ramp
+MIN_LENGTH_RAD = 1e-6
+"""Paths shorter than this (5-D chord length, rad) but not zero are ``PATH_TOO_SHORT``."""
+DUPLICATE_TOL_RAD = 1e-9
+"""Consecutive samples closer than this are duplicates and dropped."""
+PATH_TOLERANCE_RAD = 1e-3
+"""Default resolution tolerance (see ``_resolution_error``), rad: about 0.5 mm at the tip."""
+POSITION_TOL_RAD = 1e-9
+"""Input samples may lie this far beyond a position limit (rounding), rad."""
+POSITION_CLIP_RAD = 1e-6
+"""Output positions this close beyond a limit (spline overshoot between samples that touch
+the limit) are clipped onto it; farther is ``VERIFY_FAILED``, rad."""
+RATIO_TOL = 1e-6
+"""Relative tolerance on rate limits in verification (``ratio <= 1 + RATIO_TOL``)."""
+SOLVER_MARGIN = 0.995
+"""TOPPRA runs on the user-scaled rate limits times this (headroom between gridpoints)."""
+MAX_ATTEMPTS = 6
+
+_FD_STEP = 1e-6  # central-difference step for the tip derivative (rad of q, or s of time)
+_UNBOUNDED_X = 1e12  # "no bound" on sigma-dot^2 (the path parameter is normalised to [0, 1])
+
+
+class TimingStatus(enum.Enum):
+    """Outcome of a time-parameterisation request."""
+
+    SUCCESS = "success"
+    INVALID_INPUT = "invalid_input"
+    PATH_TOO_SHORT = "path_too_short"
+    INFEASIBLE = "infeasible"
+    VERIFY_FAILED = "verify_failed"
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """One joint's limits as used (after the velocity/acceleration scaling), rad units."""
+
+    q_min_rad: float
+    q_max_rad: float
+    qd_max_rad_s: float
+    qdd_max_rad_s2: float
+
+    def to_json(self) -> dict[str, float]:
+        """The four limits by name."""
+        return {
+            "q_min_rad": self.q_min_rad,
+            "q_max_rad": self.q_max_rad,
+            "qd_max_rad_s": self.qd_max_rad_s,
+            "qdd_max_rad_s2": self.qdd_max_rad_s2,
+        }
+
+
+@dataclass(frozen=True)
+class LimitRatios:
+    """Worst sampled value over its limit (the *used*, scaled limit); <= 1 means within.
+
+    ``qd`` and ``qdd``: per joint (5,), ``max |qd_j| / qd_max_j`` and ``max |qdd_j| /
+    qdd_max_j``; ``tip_speed``: ``max |dx/dt| / tip_speed_max_mm_s`` (after scaling).
+    """
+
+    qd: tuple[float, ...]
+    qdd: tuple[float, ...]
+    tip_speed: float
+
+    def to_json(self) -> dict[str, object]:
+        """``{"qd": [5], "qdd": [5], "tip_speed": float}`` (a non-finite ratio becomes None)."""
+
+        def fin(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
+        return {
+            "qd": [fin(v) for v in self.qd],
+            "qdd": [fin(v) for v in self.qdd],
+            "tip_speed": fin(self.tip_speed),
+        }
+
+
+def _empty(cols: int) -> FloatArray:
+    return np.zeros((0, cols))
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A timed trajectory, or why there is none.
+
+    On ``SUCCESS``: ``t_s`` (K,) s, ``t_s[k] = k * control_period_s``, ``t_s[-1] =
+    duration_s``; ``q_rad`` (K, 5) rad, ``qd_rad_s`` (K, 5) rad/s, ``qdd_rad_s2`` (K, 5)
+    rad/s^2 (the acceleration held over the following control period; the last row holds the
+    final braking value, ``qd`` there is exactly 0). ``q_rad[0]`` and ``q_rad[-1]`` are the
+    path's first and last samples exactly. Otherwise the arrays are empty (nothing to
+    stream) and ``reason`` says why; ``limit_ratios`` then holds the last checked attempt's
+    ratios when there was one.
+
+    ``limits_used``: per joint, the position limits and the rate limits after
+    ``velocity_scaling`` / ``acceleration_scaling``, which every sample satisfies.
+    ``tip_speed_max_mm_s``: the tip-speed limit after ``velocity_scaling``, mm/s.
+    ``attempts``: TOPPRA runs made (1 when nothing had to back off).
+    """
+
+    status: TimingStatus
+    reason: str
+    control_period_s: float
+    limits_used: tuple[JointLimits, ...]
+    tip_speed_max_mm_s: float
+    t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    q_rad: FloatArray = field(default_factory=lambda: _empty(5))
+    qd_rad_s: FloatArray = field(default_factory=lambda: _empty(5))
+    qdd_rad_s2: FloatArray = field(default_factory=lambda: _empty(5))
+    duration_s: float = 0.0
+    limit_ratios: LimitRatios | None = None
+    attempts: int = 0
+
+    def __post_init__(self) -> None:
+        for arr in (self.t_s, self.q_rad, self.qd_rad_s, self.qdd_rad_s2):
+            arr.setflags(write=False)  # a value: the arrays are ours and read-only
+
+    @property
+    def ok(self) -> bool:
+        """True on success."""
+        return self.status == TimingStatus.SUCCESS
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON-ready dict (plain lists and floats, no NaN) with exactly the keys
+        ``duration_s, control_period_s, t_s, q_rad, qd_rad_s, qdd_rad_s2, limit_ratios,
+        limits_used, status, reason``. ``limit_ratios`` is ``{"qd": [5], "qdd": [5],
+        "tip_speed": float}`` or None; ``limits_used`` a list of five dicts."""
+        return {
+            "duration_s": float(self.duration_s),
+            "control_period_s": float(self.control_period_s),
+            "t_s": self.t_s.tolist(),
+            "q_rad": self.q_rad.tolist(),
+            "qd_rad_s": self.qd_rad_s.tolist(),
+            "qdd_rad_s2": self.qdd_rad_s2.tolist(),
+            "limit_ratios": None if self.limit_ratios is None else self.limit_ratios.to_json(),
+            "limits_used": [lim.to_json() for lim in self.limits_used],
+            "status": self.status.value,
+            "reason": self.reason,
+        }
+
+
+# --------------------------------------------------------------------------- toppra
+
+
+def _toppra() -> Any:
+    """Import toppra lazily (about 1 s, it imports matplotlib) and silence its logger."""
+    import toppra
+
+    logging.getLogger("toppra").setLevel(logging.ERROR)
+    return toppra
+
+
+def preload() -> None:
+    """Import toppra now (e.g. at service start) so the first request does not pay ~1 s."""
+    _toppra()
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_unit_interval(name: str, value: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and 0.0 < v <= 1.0):
+        raise ValueError(f"{name} = {value!r} must be in (0, 1]")
+    return v
+
+
+def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> float:
+    v = float(value)
+    if not (lo < v <= hi) or math.isnan(v):
+        raise ValueError(f"{name} = {value!r} {unit} must be in ({lo:g}, {hi:g}] {unit}")
+    return v
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+@dataclass(frozen=True)
+class _Path:
+    """C2 cubic spline ``q(sigma)``, sigma in [0, 1]; toppra's geometric-path interface."""
+
+    spline: CubicSpline
+    d1: CubicSpline
+    d2: CubicSpline
+    sigma: FloatArray  # knots (n,)
+    q_first: FloatArray
+    q_last: FloatArray
+
+    @property
+    def dof(self) -> int:
+        return 5
+
+    @property
+    def path_interval(self) -> FloatArray:
+        return np.array([0.0, 1.0])
+
+    def __call__(self, ss: ArrayLike, order: int = 0) -> FloatArray:
+        fn = (self.spline, self.d1, self.d2)[order]
+        return np.asarray(fn(ss), dtype=np.float64)
+
+
+class _Tip:
+    """Tip derivatives along the path: from a tip function, or from tip samples."""
+
+    def __init__(self, fn: TipFunction | None, spline: CubicSpline | None) -> None:
+        self.fn = fn
+        self.d1 = None if spline is None else spline.derivative()
+
+    def dx_dsigma(self, path: _Path, sigma: FloatArray) -> FloatArray:
+        """``dx/dsigma`` (N, 3), mm per unit sigma."""
+        if self.d1 is not None:
+            return np.asarray(self.d1(sigma), dtype=np.float64)
+        assert self.fn is not None
+        return _directional(self.fn, path(sigma), path(sigma, 1))
+
+    def speed(
+        self, path: _Path, sigma: FloatArray, q: FloatArray, qd: FloatArray, sd: FloatArray
+    ) -> FloatArray:
+        """Tip speed (K,) mm/s at samples with joint velocities ``qd`` and ``sigma-dot``."""
+        if self.d1 is not None:
+            v = np.linalg.norm(np.asarray(self.d1(sigma)), axis=1) * sd
+        else:
+            assert self.fn is not None
+            v = np.linalg.norm(_directional(self.fn, q, qd), axis=1)
+        return np.asarray(v, dtype=np.float64)
+
+
+def _directional(fn: TipFunction, q: FloatArray, v: FloatArray) -> FloatArray:
+    """``J_tip(q) v`` (N, 3) by a central difference along ``v`` (N, 5)."""
+    h = _FD_STEP
+    both = np.asarray(fn(np.vstack([q + h * v, q - h * v])), dtype=np.float64)
+    n = q.shape[0]
+    return (both[:n] - both[n:]) / (2.0 * h)
+
+
+# --------------------------------------------------------------------------- profile
+
+
+@dataclass(frozen=True)
+class _Profile:
+    """TOPPRA's answer: gridpoints ``sigma`` (N+1,), ``x = sigma-dot^2`` (N+1,)."""
+
+    grid: FloatArray
+    x: FloatArray
+
+
+@dataclass(frozen=True)
+class _Samples:
+    t: FloatArray
+    sigma: FloatArray
+    sd: FloatArray
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+    tip_speed: FloatArray
+
+
+def _smooth_vel(tau: FloatArray) -> FloatArray:
+    """Quintic smoothstep ``10 tau^3 - 15 tau^4 + 6 tau^5``: the ramp's speed / cruise speed."""
+    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+
+
+def _smooth_pos(tau: FloatArray) -> FloatArray:
+    """Its integral normalised to 1 at ``tau = 1``: ``5 tau^4 - 6 tau^5 + 2 tau^6``."""
+    return tau**4 * (5.0 - 6.0 * tau + 2.0 * tau * tau)
+
+
+def _rate_bound(
+    path: _Path, tip: _Tip, vel: FloatArray, tip_max: float, sig: FloatArray
+) -> FloatArray:
+    """Largest ``x = sigma-dot^2`` the joint-velocity and tip-speed limits allow at ``sig``."""
+    d1 = np.abs(path(sig, 1))
+    with np.errstate(divide="ignore"):
+        xb = np.min((vel[None, :] / d1) ** 2, axis=1)
+        if math.isfinite(tip_max):
+            dx = np.linalg.norm(tip.dx_dsigma(path, sig), axis=1)
+            xb = np.minimum(xb, (tip_max / dx) ** 2)
+    return np.asarray(np.minimum(xb, _UNBOUNDED_X), dtype=np.float64)
+
+
+def _interval_bound(
+    path: _Path, tip: _Tip, vel: FloatArray, tip_max: float, grid: FloatArray
+) -> FloatArray:
+    """Conservative ``x`` bound per gridpoint (N+1,): the rate bound's minimum over
+    ``BOUND_SUBSAMPLES`` points of both adjacent stages. With ``x`` linear in ``sigma`` on a
+    stage (constant path acceleration), the bound then holds all along the stage."""
+    frac = np.linspace(0.0, 1.0, BOUND_SUBSAMPLES + 1)
+    pts = grid[:-1, None] + frac[None, :] * np.diff(grid)[:, None]
+    b = _rate_bound(path, tip, vel, tip_max, pts.ravel()).reshape(pts.shape).min(axis=1)
+    out = np.empty(grid.size)
+    out[0], out[-1] = b[0], b[-1]
+    out[1:-1] = np.minimum(b[:-1], b[1:])
+    return out
+
+
+def _end_accel(path: _Path, acc: FloatArray) -> tuple[float, float]:
+    """Path acceleration the joint limits allow at rest at each end, ``min acc / |q'|``."""
+    d = np.abs(path(np.array([0.0, 1.0]), 1))
+    with np.errstate(divide="ignore"):
+        a = np.min(acc[None, :] / d, axis=1)
+    return float(min(a[0], _UNBOUNDED_X)), float(min(a[1], _UNBOUNDED_X))
+
+
+@dataclass(frozen=True)
+class _Ramp:
+    """One end's smooth start (or stop): cruise speed ``v`` (sigma/s) reached over ``length``."""
+
+    v: float
+    length: float
+
+
+def _ramp_length(v: float, a: float, ramp_time_s: float) -> float:
+    """Path length of the quintic ramp to speed ``v`` with peak acceleration <= ``a``."""
+    duration = max(ramp_time_s, _PEAK_OVER_MEAN * v / a)
+    return 0.5 * v * duration
+
+
+def _bisect(pred: Callable[[float], bool], hi: float) -> float:
+    """Largest ``v`` in [0, hi] with ``pred(v)`` (pred monotone: true below, false above)."""
+    if pred(hi):
+        return hi
+    lo = 0.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if pred(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _plan_ramps(
+    path: _Path,
+    tip: _Tip,
+    vel: FloatArray,
+    acc: FloatArray,
+    tip_max: float,
+    n_uniform: int,
+    ramp_time_s: float,
+) -> tuple[_Ramp, _Ramp]:
+    """Cruise speeds and lengths of the start and stop ramps.
+
+    Each ramp's cruise speed is the largest the velocity-type limits allow all along it (on a
+    preliminary uniform grid); when the two would overlap, both aim at the common speed at
+    which they meet (a bell-shaped speed profile on short paths).
+    """
+    pre = np.linspace(0.0, 1.0, BOUND_SUBSAMPLES * n_uniform + 1)
+    xb = _rate_bound(path, tip, vel, tip_max, pre)
+    a0, a1 = (RAMP_ACCEL_FRACTION * a for a in _end_accel(path, acc))
+    pmin0 = np.minimum.accumulate(xb)  # min over [0, pre[i]]
+    pmin1 = np.minimum.accumulate(xb[::-1])  # min over [1 - pre[i], 1]
+    hi = math.sqrt(float(xb.max()))
+
+    def fits(pmin: FloatArray, a: float) -> Callable[[float], bool]:
+        def pred(v: float) -> bool:
+            i = int(np.searchsorted(pre, _ramp_length(v, a, ramp_time_s)))
+            return bool(v * v <= pmin[min(i, pre.size - 1)])
+
+        return pred
+
+    v0 = _bisect(fits(pmin0, a0), hi)
+    v1 = _bisect(fits(pmin1, a1), hi)
+    total = _ramp_length(v0, a0, ramp_time_s) + _ramp_length(v1, a1, ramp_time_s)
+    if total > 1.0:
+        w = _bisect(
+            lambda v: _ramp_length(v, a0, ramp_time_s) + _ramp_length(v, a1, ramp_time_s) <= 1.0,
+            max(v0, v1),
+        )
+        v0, v1 = min(v0, w), min(v1, w)
+        if v0 == v1 == w:  # the ramps meet: close the gap bisection leaves between them
+            r0 = _ramp_length(w, a0, ramp_time_s)
+            return _Ramp(w, r0), _Ramp(w, 1.0 - r0)
+    return (
+        _Ramp(v0, _ramp_length(v0, a0, ramp_time_s)),
+        _Ramp(v1, _ramp_length(v1, a1, ramp_time_s)),
+    )
+
+
+def _ramp_cap(ramp: _Ramp, dist: FloatArray) -> FloatArray:
+    """The ramp's ``x`` at distance ``dist`` (N,) from its end of the path (inf beyond it)."""
+    tau_tab = np.linspace(0.0, 1.0, 257)
+    tau = np.interp(dist / ramp.length, _smooth_pos(tau_tab), tau_tab)
+    return np.where(dist <= ramp.length, (ramp.v * _smooth_vel(tau)) ** 2, _UNBOUNDED_X)
+
+
+def _grid_and_caps(
+    n_uniform: int, start: _Ramp | None, stop: _Ramp | None
+) -> tuple[FloatArray, FloatArray]:
+    """Gridpoints (uniform, plus ``RAMP_GRIDPOINTS - 1`` equal-time points inside each
+    ramp) and the ramps' cap on ``x`` at each (``_UNBOUNDED_X`` outside them, 0 at the ends)."""
+    tau = np.arange(1, RAMP_GRIDPOINTS) / RAMP_GRIDPOINTS
+    pts = [np.linspace(0.0, 1.0, n_uniform + 1)]
+    if start is not None:
+        pts.append(start.length * _smooth_pos(tau))
+    if stop is not None:
+        pts.append(1.0 - stop.length * _smooth_pos(tau))
+    p = np.unique(np.clip(np.concatenate(pts), 0.0, 1.0))
+    p = p[np.concatenate([[True], np.diff(p) > 1e-12])]
+    p[0], p[-1] = 0.0, 1.0
+    cap = np.full(p.size, _UNBOUNDED_X)
+    if start is not None:
+        cap = np.minimum(cap, _ramp_cap(start, p))
+    if stop is not None:
+        cap = np.minimum(cap, _ramp_cap(stop, 1.0 - p))
+    cap[[0, -1]] = 0.0
+    return p, cap
+
+
+def _stage_points(grid: FloatArray, knots: FloatArray) -> FloatArray:
+    """Fractions ``theta`` (N+1, P) of each stage where the acceleration limits are imposed:
+    ``STAGE_FRACTIONS`` and every spline knot inside the stage (padded with 1)."""
+    base = np.asarray(STAGE_FRACTIONS)
+    n = grid.size
+    lo = np.searchsorted(knots, grid[:-1], side="right")
+    hi = np.searchsorted(knots, grid[1:], side="left")
+    count = np.maximum(hi - lo, 0)
+    kmax = int(count.max()) if count.size else 0
+    theta = np.ones((n, base.size + kmax))
+    theta[:, : base.size] = base
+    if kmax:
+        j = np.arange(kmax)
+        kidx = np.minimum(lo[:, None] + j[None, :], knots.size - 1)
+        inner = (knots[kidx] - grid[:-1, None]) / np.diff(grid)[:, None]
+        theta[:-1, base.size :] = np.where(j[None, :] < count[:, None], inner, 1.0)
+    theta[-1, :] = 0.0  # the last gridpoint has no stage after it
+    return theta
+
+
+AccelParams = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _accel_params(path: _Path, grid: FloatArray, acc: FloatArray) -> list[AccelParams]:
+    """Joint-acceleration constraints at several points of every stage (``_stage_points``).
+
+    On stage i (constant ``u``, ``x(sigma) = x_i + 2 (sigma - sigma_i) u``) the joint
+    acceleration at ``sigma_p = sigma_i + theta Delta_i`` is ``(q'(sigma_p) + 2 theta Delta_i
+    q''(sigma_p)) u + q''(sigma_p) x_i``: linear in ``(u_i, x_i)``, TOPPRA's canonical form.
+    ``theta = 0, 1`` is toppra's ``Interpolation`` scheme; the knots matter because ``q''`` of
+    a cubic spline is piecewise linear with its extremes there. One ``(a, b, c, F, g)`` per
+    point column: ``a, b, c`` (N+1, 5), ``F = [I; -I]`` (10, 5), ``g`` (10,). (Small separate
+    constraints keep the seidel wrapper's ``a F^T`` products below OpenBLAS's threading
+    threshold; its threads cost several ms when the cores are busy.)
+    """
+    theta = _stage_points(grid, path.sigma)
+    n, npts = theta.shape
+    delta = np.append(np.diff(grid), 0.0)
+    span = theta * delta[:, None]
+    sp = np.minimum(grid[:, None] + span, 1.0).ravel()
+    d1 = path(sp, 1).reshape(n, npts, 5)
+    d2 = path(sp, 2).reshape(n, npts, 5)
+    a = d1 + 2.0 * span[:, :, None] * d2
+    f = np.vstack([np.eye(5), -np.eye(5)])
+    g = np.concatenate([acc, acc])
+    zero = np.zeros((n, 5))
+    return [
+        (np.ascontiguousarray(a[:, p]), np.ascontiguousarray(d2[:, p]), zero, f, g)
+        for p in range(npts)
+    ]
+
+
+def _solve(
+    tp: Any,
+    path: _Path,
+    tip: _Tip,
+    vel: FloatArray,
+    acc: FloatArray,
+    tip_max: float,
+    n_uniform: int,
+    ramp_time_s: float,
+) -> tuple[_Profile | None, str]:
+    """One TOPPRA run; ``(profile, "")`` or ``(None, why)``."""
+    if ramp_time_s > 0:
+        start, stop = _plan_ramps(path, tip, vel, acc, tip_max, n_uniform, ramp_time_s)
+        grid, cap = _grid_and_caps(n_uniform, start, stop)
+    else:
+        grid, cap = _grid_and_caps(n_uniform, None, None)
+    xmax = np.minimum(cap, _interval_bound(path, tip, vel, tip_max, grid))
+    xbound = np.column_stack([np.zeros(grid.size), xmax])
+    accel = _accel_params(path, grid, acc)
+    con = tp.constraint
+    base: Any = con.LinearConstraint
+
+    class _XBound(base):  # type: ignore[misc]
+        """Bounds on ``x = sigma-dot^2`` only: joint velocities, tip speed, ramps."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.dof = 5
+            self._format_string = "    path-velocity bound\n"
+
+        def compute_constraint_params(self, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+            del args, kwargs
+            return None, None, None, None, None, None, xbound
+
+    class _Accel(base):  # type: ignore[misc]
+        """Joint accelerations at one point of every stage (see ``_accel_params``)."""
+
+        def __init__(self, params: AccelParams) -> None:
+            super().__init__()
+            self.dof = 5
+            self.identical = True
+            self.discretization_type = con.DiscretizationType.Interpolation
+            self._format_string = "    joint acceleration (sub-sampled stages)\n"
+            self.params = params
+
+        def compute_constraint_params(self, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+            del args, kwargs
+            return (*self.params, None, None)
+
+    algo = tp.algorithm.TOPPRA(
+        [*(_Accel(p) for p in accel), _XBound()],
+        path,
+        gridpoints=grid,
+        solver_wrapper="seidel",
+        parametrizer="ParametrizeConstAccel",
+    )
+    try:
+        _, sd, _ = algo.compute_parameterization(0.0, 0.0)
+    except (ValueError, ArithmeticError) as exc:  # pragma: no cover - toppra internals
+        return None, f"TOPPRA raised {type(exc).__name__}: {exc}"
+    code = algo.problem_data.return_code
+    if sd is None or not np.all(np.isfinite(sd)) or code.name != "Ok":
+        return None, f"TOPPRA: {code.value} ({grid.size} gridpoints)"
+    x = np.asarray(sd, dtype=np.float64) ** 2
+    x[[0, -1]] = 0.0
+    stall = x[:-1] + x[1:] <= 0.0
+    if stall.any():
+        i = int(np.flatnonzero(stall)[0])
+        return None, f"TOPPRA stalls (zero path velocity) at {100.0 * grid[i]:.0f}% of the path"
+    return _Profile(grid, x), ""
+
+
+def _sample(profile: _Profile, path: _Path, tip: _Tip, period: float) -> _Samples:
+    """Sample the constant-acceleration parametrisation at ``k * period``, dilated to fit."""
+    g, x = profile.grid, profile.x
+    sd_g = np.sqrt(x)
+    ds = np.diff(g)
+    u = (x[1:] - x[:-1]) / (2.0 * ds)
+    tg = np.concatenate([[0.0], np.cumsum(2.0 * ds / (sd_g[:-1] + sd_g[1:]))])
+    t_end = float(tg[-1])
+    n_steps = max(1, math.ceil(t_end / period - 1e-9))
+    k = n_steps * period / t_end  # >= 1: uniform slow-down to a whole number of periods
+    t_out = np.asarray(np.arange(n_steps + 1) * period, dtype=np.float64)
+    t = t_out / k
+    idx = np.clip(np.searchsorted(tg, t, side="right") - 1, 0, g.size - 2)
+    dt = t - tg[idx]
+    ui = u[idx]
+    sd = sd_g[idx] + ui * dt
+    sigma = g[idx] + sd_g[idx] * dt + 0.5 * ui * dt * dt
+    sigma[-1], sd[-1] = 1.0, 0.0
+    sd = np.maximum(sd, 0.0)
+    sigma = np.clip(sigma, 0.0, 1.0)
+    q = path(sigma)
+    q[0], q[-1] = path.q_first, path.q_last
+    d1, d2 = path(sigma, 1), path(sigma, 2)
+    qd = d1 * (sd / k)[:, None]
+    qdd = (d2 * (sd * sd)[:, None] + d1 * ui[:, None]) / (k * k)
+    qd[-1] = 0.0
+    speed = tip.speed(path, sigma, q, qd, sd / k)
+    return _Samples(t_out, sigma, sd / k, q, qd, qdd, speed)
+
+
+@dataclass(frozen=True)
+class _Check:
+    ratios: LimitRatios
+    qd_ratio: FloatArray
+    qdd_ratio: FloatArray
+    reason: str  # empty when every limit holds
+    position: bool  # the breach is a position limit (retiming cannot help)
+
+
+def _verify(
+    smp: _Samples,
+    lo: FloatArray,
+    hi: FloatArray,
+    vel: FloatArray,
+    acc: FloatArray,
+    tip_max: float,
+) -> _Check:
+    qd_r = np.max(np.abs(smp.qd), axis=0) / vel
+    qdd_r = np.max(np.abs(smp.qdd), axis=0) / acc
+    tip_r = float(np.max(smp.tip_speed) / tip_max) if math.isfinite(tip_max) else 0.0
+    if not math.isfinite(tip_r):  # pragma: no cover - the tip function was probed finite
+        tip_r = math.inf
+    ratios = LimitRatios(tuple(map(float, qd_r)), tuple(map(float, qdd_r)), tip_r)
+    out = (smp.q < lo) | (smp.q > hi)
+    if out.any():
+        k, j = np.argwhere(out)[0]
+        v = smp.q[k, j]
+        lim = lo[j] if v < lo[j] else hi[j]
+        why = (
+            f"{JOINT_NAMES[j]} position {v:.6f} rad ({np.degrees(v):.3f} deg) beyond its limit "
+            f"{lim:.6f} rad ({np.degrees(lim):.1f} deg) at t = {smp.t[k]:.3f} s "
+            "(the spline through the samples leaves the joint range)"
+        )
+        return _Check(ratios, qd_r, qdd_r, why, True)
+    for name, arr, lim, unit in (
+        ("velocity", smp.qd, vel, "rad/s"),
+        ("acceleration", smp.qdd, acc, "rad/s^2"),
+    ):
+        r = np.abs(arr) / lim
+        if r.max() > 1.0 + RATIO_TOL:
+            k, j = np.unravel_index(int(np.argmax(r)), r.shape)
+            why = (
+                f"{JOINT_NAMES[j]} {name} {abs(arr[k, j]):.6f} {unit} exceeds its limit "
+                f"{lim[j]:.6f} {unit} at t = {smp.t[k]:.3f} s"
+            )
+            return _Check(ratios, qd_r, qdd_r, why, False)
+    if tip_r > 1.0 + RATIO_TOL:
+        k = int(np.argmax(smp.tip_speed))
+        why = (
+            f"tip speed {smp.tip_speed[k]:.4f} mm/s exceeds its limit {tip_max:.4f} mm/s "
+            f"at t = {smp.t[k]:.3f} s"
+        )
+        return _Check(ratios, qd_r, qdd_r, why, False)
+    return _Check(ratios, qd_r, qdd_r, "", False)
+
+
+def _resolution_error(sig: FloatArray, qk: FloatArray) -> tuple[float, int] | None:
+    """How well the samples resolve the path: the largest distance (rad) from a sample to the
+    spline through every other sample, and that sample's index; None below 5 samples.
+
+    For a smooth, densely sampled path this is tiny (the interpolation error is O(h^4)) and
+    bounds the error of the spline through all samples; at a kink or where samples are
+    sparse it is of the order of the spline's departure from the true path."""
+    n = qk.shape[0]
+    if n < 5:
+        return None
+    even = np.arange(0, n, 2)
+    if even[-1] != n - 1:
+        even = np.append(even, n - 1)
+    odd = np.setdiff1d(np.arange(n), even)
+    coarse = CubicSpline(sig[even], qk[even], bc_type="not-a-knot")
+    err = np.linalg.norm(coarse(sig[odd]) - qk[odd], axis=1)
+    worst = int(np.argmax(err))
+    return float(err[worst]), int(odd[worst])
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def time_parameterize(
+    q5d_rad: ArrayLike,
+    robot: RobotDescription,
+    tip: TipSource,
+    *,
+    control_period_s: float = CONTROL_PERIOD_S,
+    velocity_scaling: float = 1.0,
+    acceleration_scaling: float = 1.0,
+    tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S,
+    gridpoints: int = DEFAULT_GRIDPOINTS,
+    ramp_time_s: float = RAMP_TIME_S,
+    path_tolerance_rad: float = PATH_TOLERANCE_RAD,
+    min_length_rad: float = MIN_LENGTH_RAD,
+    max_attempts: int = MAX_ATTEMPTS,
+) -> Trajectory:
+    """Time-optimal rest-to-rest timing of a dense five-joint path, verified at the samples.
+
+    ``q5d_rad``: (M, 5) rad, the path's samples in order (``PlanResult.q_rad``: ``q1..q3``
+    and the pivot's ``q4 = f, q5 = g``). ``robot``: limits (``q_min_rad`` ... (5,)).
+    ``tip``: where the forceps tip is, for the tip-speed limit: a :class:`SaroaKinematics`
+    (``forward5``), a function (N, 5) rad -> (N, 3) mm, or tip samples (M, 3) mm matching
+    ``q5d_rad`` row for row (``PlanResult.tip_mm``).
+
+    ``control_period_s`` in (0, 0.1] s; ``velocity_scaling`` and ``acceleration_scaling`` in
+    (0, 1] scale the joint velocity (and the tip speed) and joint acceleration limits;
+    ``tip_speed_max_mm_s`` > 0 mm/s (``math.inf`` disables it, see
+    :data:`TIP_SPEED_MAX_MM_S`); ``gridpoints`` uniform TOPPRA stages in [10, 5000];
+    ``ramp_time_s`` in [0, 2] s the shortest smooth start/stop ramp (0: none, TOPPRA's steps);
+    ``path_tolerance_rad`` > 0; ``min_length_rad`` >= 0; ``max_attempts`` in [1, 20].
+    Raises ``ValueError`` for parameters out of range; every outcome for the path itself is a
+    :class:`Trajectory` (see the module docstring for the statuses).
+    """
+    period = _check_range("control_period_s", control_period_s, 0.0, 0.1, "s")
+    vs = _check_unit_interval("velocity_scaling", velocity_scaling)
+    acs = _check_unit_interval("acceleration_scaling", acceleration_scaling)
+    tip_lim = float(tip_speed_max_mm_s)
+    if not tip_lim > 0.0:
+        raise ValueError(f"tip_speed_max_mm_s = {tip_speed_max_mm_s!r} mm/s must be > 0 mm/s")
+    if (
+        isinstance(gridpoints, bool)
+        or int(gridpoints) != gridpoints
+        or not (10 <= gridpoints <= 5000)
+    ):
+        raise ValueError(f"gridpoints = {gridpoints!r} must be an integer in [10, 5000]")
+    if not 0.0 <= float(ramp_time_s) <= 2.0:
+        raise ValueError(f"ramp_time_s = {ramp_time_s!r} s must be in [0, 2] s")
+    if not float(path_tolerance_rad) > 0.0:
+        raise ValueError(f"path_tolerance_rad = {path_tolerance_rad!r} rad must be > 0 rad")
+    if not float(min_length_rad) >= 0.0:
+        raise ValueError(f"min_length_rad = {min_length_rad!r} rad must be >= 0 rad")
+    if int(max_attempts) != max_attempts or not 1 <= max_attempts <= 20:
+        raise ValueError(f"max_attempts = {max_attempts!r} must be an integer in [1, 20]")
+
+    lo, hi = robot.q_min_rad, robot.q_max_rad
+    vel = robot.qd_max_rad_s * vs
+    acc = robot.qdd_max_rad_s2 * acs
+    tip_max = tip_lim * vs
+    limits = tuple(
+        JointLimits(float(lo[j]), float(hi[j]), float(vel[j]), float(acc[j])) for j in range(5)
+    )
+
+    def result(status: TimingStatus, reason: str, **kw: Any) -> Trajectory:
+        return Trajectory(status, reason, period, limits, tip_max, **kw)
+
+    # ---- the path samples
+    try:
+        q = np.array(q5d_rad, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        return result(TimingStatus.INVALID_INPUT, f"path is not a numeric array: {exc}")
+    if q.ndim != 2 or q.shape[1] != 5 or q.shape[0] < 1:
+        return result(
+            TimingStatus.INVALID_INPUT, f"path must have shape (M >= 1, 5), got {q.shape}"
+        )
+    bad = ~np.isfinite(q)
+    if bad.any():
+        k, j = np.argwhere(bad)[0]
+        return result(
+            TimingStatus.INVALID_INPUT, f"path sample {k} has {JOINT_NAMES[j]} = {q[k, j]}"
+        )
+    out = (q < lo - POSITION_TOL_RAD) | (q > hi + POSITION_TOL_RAD)
+    if out.any():
+        k, j = np.argwhere(out)[0]
+        v = q[k, j]
+        lim, side = (lo[j], "below its minimum") if v < lo[j] else (hi[j], "above its maximum")
+        return result(
+            TimingStatus.INVALID_INPUT,
+            f"path sample {k}: {JOINT_NAMES[j]} = {v:.6f} rad ({np.degrees(v):.2f} deg) is "
+            f"{side} {lim:.6f} rad ({np.degrees(lim):.1f} deg)",
+        )
+
+    # ---- the tip source
+    tip_fn: TipFunction | None = None
+    tip_samples: FloatArray | None = None
+    if isinstance(tip, SaroaKinematics):
+        kin = tip
+
+        def _fk(qq: FloatArray) -> FloatArray:
+            return kin.forward5(qq)[0]
+
+        tip_fn = _fk
+    elif callable(tip):
+        tip_fn = tip
+    else:
+        try:
+            tip_samples = np.array(tip, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            return result(TimingStatus.INVALID_INPUT, f"tip samples are not numeric: {exc}")
+        if tip_samples.shape != (q.shape[0], 3):
+            return result(
+                TimingStatus.INVALID_INPUT,
+                f"tip samples must have shape ({q.shape[0]}, 3) to match the path, "
+                f"got {tip_samples.shape}",
+            )
+        if not np.all(np.isfinite(tip_samples)):
+            k = int(np.flatnonzero(~np.all(np.isfinite(tip_samples), axis=1))[0])
+            return result(TimingStatus.INVALID_INPUT, f"tip sample {k} is not finite")
+
+    # ---- length, duplicates
+    seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    length = float(seg.sum())
+    if length == 0.0:
+        return result(
+            TimingStatus.SUCCESS,
+            "zero-length path (start == goal): one sample at rest",
+            t_s=np.zeros(1),
+            q_rad=q[:1].copy(),
+            qd_rad_s=np.zeros((1, 5)),
+            qdd_rad_s2=np.zeros((1, 5)),
+            duration_s=0.0,
+            limit_ratios=LimitRatios((0.0,) * 5, (0.0,) * 5, 0.0),
+        )
+    if length < min_length_rad:
+        return result(
+            TimingStatus.PATH_TOO_SHORT,
+            f"path length {length:.3g} rad is below {min_length_rad:.3g} rad: nothing to "
+            "time (the arm is at its goal to within that)",
+        )
+    keep = [0]
+    acc_len = 0.0
+    for i in range(1, q.shape[0]):
+        acc_len += seg[i - 1]
+        if acc_len > DUPLICATE_TOL_RAD:
+            keep.append(i)
+            acc_len = 0.0
+    if keep[-1] != q.shape[0] - 1:
+        keep[-1] = q.shape[0] - 1  # the last sample is the goal: it replaces its near twin
+    if len(keep) < 2:  # pragma: no cover - length >= min_length rules this out
+        keep = [0, q.shape[0] - 1]
+    qk = q[keep]
+    chord = np.linalg.norm(np.diff(qk, axis=0), axis=1)
+    sig = np.concatenate([[0.0], np.cumsum(chord)])
+    sig /= sig[-1]
+    sig[-1] = 1.0
+    spline = CubicSpline(sig, qk, bc_type="not-a-knot")
+    path = _Path(spline, spline.derivative(), spline.derivative(2), sig, q[0].copy(), q[-1].copy())
+    resolved = _resolution_error(sig, qk)
+    if resolved is not None and resolved[0] > path_tolerance_rad:
+        err, i = resolved
+        return result(
+            TimingStatus.INVALID_INPUT,
+            f"path not resolved by its samples: a spline through every other sample misses "
+            f"sample {keep[i]} by {err:.3g} rad (tolerance {path_tolerance_rad:.3g} rad); the "
+            "path has a kink or is too sparse, sample it more densely",
+        )
+    if tip_fn is not None:
+        probe = np.asarray(tip_fn(qk), dtype=np.float64)
+        if probe.shape != (qk.shape[0], 3) or not np.all(np.isfinite(probe)):
+            return result(
+                TimingStatus.INVALID_INPUT,
+                f"the tip function must map (N, 5) rad to finite (N, 3) mm; on the path it "
+                f"gave shape {probe.shape}"
+                + ("" if np.all(np.isfinite(probe)) else " with non-finite values"),
+            )
+    tip_model = _Tip(tip_fn, None if tip_samples is None else CubicSpline(sig, tip_samples[keep]))
+
+    # ---- TOPPRA with back-off, verified at the control period
+    tp = _toppra()
+    vel_i, acc_i, tip_i = vel * SOLVER_MARGIN, acc * SOLVER_MARGIN, tip_max * SOLVER_MARGIN
+    n_grid = int(gridpoints)
+    grid_tries = 0
+    last_ratios: LimitRatios | None = None
+    why = ""
+    for attempt in range(1, int(max_attempts) + 1):
+        profile, why = _solve(tp, path, tip_model, vel_i, acc_i, tip_i, n_grid, ramp_time_s)
+        if profile is None:
+            if grid_tries < 2 and attempt < max_attempts:
+                grid_tries += 1
+                n_grid = min(2 * n_grid, 5000)
+                continue
+            return result(
+                TimingStatus.INFEASIBLE,
+                f"no time parameterisation: {why}",
+                limit_ratios=last_ratios,
+                attempts=attempt,
+            )
+        smp = _sample(profile, path, tip_model, period)
+        clipped = np.clip(smp.q, lo, hi)
+        if np.max(np.abs(clipped - smp.q)) <= POSITION_CLIP_RAD:
+            smp = dataclasses.replace(smp, q=clipped)
+        chk = _verify(smp, lo, hi, vel, acc, tip_max)
+        last_ratios = chk.ratios
+        if not chk.reason:
+            return result(
+                TimingStatus.SUCCESS,
+                f"timed: {smp.t[-1]:.3f} s, {smp.t.size} samples, {profile.grid.size} "
+                f"gridpoints, {attempt} attempt(s)",
+                t_s=smp.t,
+                q_rad=smp.q,
+                qd_rad_s=smp.qd,
+                qdd_rad_s2=smp.qdd,
+                duration_s=float(smp.t[-1]),
+                limit_ratios=chk.ratios,
+                attempts=attempt,
+            )
+        why = chk.reason
+        if chk.position:
+            break
+        # targeted back-off: tighten what broke
+        over_v = chk.qd_ratio > 1.0 + RATIO_TOL
+        over_a = chk.qdd_ratio > 1.0 + RATIO_TOL
+        vel_i = np.where(over_v, vel_i * np.minimum(0.97, 0.99 / chk.qd_ratio), vel_i)
+        acc_i = np.where(over_a, acc_i * np.minimum(0.97, 0.99 / chk.qdd_ratio), acc_i)
+        if chk.ratios.tip_speed > 1.0 + RATIO_TOL:
+            tip_i *= min(0.97, 0.99 / chk.ratios.tip_speed)
+    return result(
+        TimingStatus.VERIFY_FAILED,
+        f"sampled trajectory breaks a limit: {why}",
+        limit_ratios=last_ratios,
+        attempts=attempt,
+    )
