@@ -22,6 +22,7 @@ from drivers.cia402 import Cia402State as S
 from drivers.cia402 import NmtCommand, PositionScale
 from drivers.errors import InvalidInputError
 from drivers.sim_arm import DEFAULT_QD_MAX_RAD_S, DEFAULT_QDD_MAX_RAD_S2, SimArm, main
+from planning.robot import RobotDescription
 
 DT = 0.004
 NODES = (1, 2, 3, 4, 5)
@@ -576,3 +577,8 @@ def test_initial_positions_and_limits_are_parameters() -> None:
         assert math.isclose(m.sim.drive(1).qd_max_rad_s, 0.05)
     finally:
         m.close()
+
+
+def test_default_limits_are_the_robot_descriptions(robot: RobotDescription) -> None:
+    np.testing.assert_allclose(DEFAULT_QD_MAX_RAD_S, robot.qd_max_rad_s)
+    np.testing.assert_allclose(DEFAULT_QDD_MAX_RAD_S2, robot.qdd_max_rad_s2)
