@@ -718,6 +718,8 @@ class CanopenArmDriver(ArmDriver):
         self._command = _Command()
         self._host_hb_due_s = -math.inf
         self._watchdog_reason = ""
+        self._cycle_hook: Callable[[float], None] | None = None
+        self.hook_errors = 0
         self._tracker = DriveTracker(
             self.config.node_ids,
             self.config.scales,
@@ -767,6 +769,15 @@ class CanopenArmDriver(ArmDriver):
     @property
     def tracker(self) -> DriveTracker:
         return self._tracker
+
+    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None:
+        """Run ``hook(now_s)`` at the start of every SYNC cycle, before the RPDOs are built.
+
+        The streaming loop uses it so that each setpoint it sets goes out with the very next
+        SYNC (no phase drift between two timers). A hook that raises commands quick stop and
+        is removed; ``hook_errors`` counts such failures.
+        """
+        self._cycle_hook = hook
 
     # -- start-up -------------------------------------------------------------------------------
 
@@ -963,6 +974,16 @@ class CanopenArmDriver(ArmDriver):
             now = self.clock.monotonic()
             self._tracker.note_sync(now)
             self._watchdog(now)
+            hook = self._cycle_hook
+            if hook is not None:
+                try:
+                    hook(now)
+                except Exception as exc:
+                    self.hook_errors += 1
+                    self._cycle_hook = None
+                    LOG.exception("cycle hook failed; quick stop")
+                    self._watchdog_reason = f"cycle hook failed: {exc!r}"
+                    self.quick_stop()
             with self._lock:
                 frames = [
                     (cia402.rpdo1_cob_id(n), cia402.encode_rpdo1(t, cw))

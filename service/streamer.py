@@ -1,0 +1,431 @@
+"""The streaming loop: one setpoint per SYNC, vetted before it goes out, feedback every cycle.
+
+The loop runs inside the driver's SYNC cycle (``CanopenArmDriver.set_cycle_hook``): the SYNC
+source is the fixed-rate timer on absolute deadlines (a thread, or the kernel's broadcast
+manager on SocketCAN), and each setpoint set in cycle k goes out in the RPDOs of the same
+SYNC. There is no second timer to drift against the SYNC.
+
+Per cycle (``ros2_control``'s read -> update -> write, with the measured time passed in):
+
+1. read: the measured state and drive status from the driver;
+2. check the measured state (the guard: pivot error, clearance, following error, ...);
+3. update: the next setpoint (trajectory, controlled-stop ramp, or hold);
+4. vet it with the guard: a bad setpoint is never sent, ramp setpoints included;
+5. write: ``send_setpoint``; record planned time, send time, lateness and the measured state.
+
+A trip ends the trajectory at once: a soft one switches to a controlled-stop ramp, a hard one
+commands CiA 402 quick stop. Nothing of the interrupted trajectory is sent after the trip.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.base import DriveStatus, MeasuredState
+
+FloatArray = NDArray[np.float64]
+
+
+class GuardAction(enum.IntEnum):
+    """What the guard wants; ordered so that ``max`` is the escalation."""
+
+    CONTINUE = 0
+    CONTROLLED_STOP = 1
+    QUICK_STOP = 2
+
+
+@dataclass(frozen=True)
+class GuardDecision:
+    """The guard's answer for one input: the action, whether to send, and why."""
+
+    action: GuardAction
+    send: bool
+    reason: str = ""
+    events: tuple[Any, ...] = ()
+
+
+ALLOW = GuardDecision(GuardAction.CONTINUE, True)
+
+
+class CycleGuard(Protocol):
+    """The one place safety checks plug into the loop (``service.safety_shell`` fills it)."""
+
+    def on_feedback(
+        self,
+        measured: MeasuredState,
+        drive: DriveStatus,
+        commanded_q_rad: FloatArray | None,
+        t_s: float,
+        lateness_s: float,
+    ) -> GuardDecision:
+        """Check the measured state and the drives; called first in every cycle."""
+        ...
+
+    def on_setpoint(
+        self, q_rad: FloatArray, prev_q_rad: FloatArray | None, dt_s: float, t_s: float
+    ) -> GuardDecision:
+        """Vet a setpoint before it is sent."""
+        ...
+
+
+class DriverLike(Protocol):
+    """What the loop needs of ``CanopenArmDriver``."""
+
+    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None: ...
+
+    def read_state(self) -> MeasuredState: ...
+
+    def drive_status(self) -> DriveStatus: ...
+
+    def send_setpoint(self, q_rad: Any, t_s: float) -> Any: ...
+
+    def quick_stop(self) -> Any: ...
+
+
+class Outcome(enum.Enum):
+    """How an execution ended."""
+
+    SUCCEEDED = "succeeded"
+    CANCELLED = "cancelled"
+    STOPPED_BY_SAFETY = "stopped_by_safety"
+    FAILED = "failed"
+
+
+class Phase(enum.Enum):
+    """Where the loop is."""
+
+    RUNNING = "running"
+    STOP_RAMP = "stop_ramp"
+    SETTLING = "settling"
+    DONE = "done"
+
+
+RampFn = Callable[[int], FloatArray]
+"""Given the trajectory index reached, the controlled-stop ramp's setpoints (K, 5)."""
+
+
+@dataclass
+class CycleLog:
+    """Per-cycle record, preallocated: index ``i`` is the i-th cycle of the execution."""
+
+    capacity: int
+    t_plan_s: FloatArray = field(init=False)
+    t_cycle_s: FloatArray = field(init=False)
+    lateness_s: FloatArray = field(init=False)
+    setpoint_rad: FloatArray = field(init=False)
+    measured_rad: FloatArray = field(init=False)
+    kind: NDArray[np.int8] = field(init=False)  # 0 none, 1 trajectory, 2 ramp, 3 hold
+    n: int = 0
+
+    def __post_init__(self) -> None:
+        self.t_plan_s = np.full(self.capacity, np.nan)
+        self.t_cycle_s = np.full(self.capacity, np.nan)
+        self.lateness_s = np.full(self.capacity, np.nan)
+        self.setpoint_rad = np.full((self.capacity, 5), np.nan)
+        self.measured_rad = np.full((self.capacity, 5), np.nan)
+        self.kind = np.zeros(self.capacity, dtype=np.int8)
+
+    def add(
+        self,
+        t_plan: float,
+        t_cycle: float,
+        late: float,
+        sp: FloatArray | None,
+        meas: FloatArray,
+        kind: int,
+    ) -> None:
+        """Record one cycle; beyond capacity the log stops growing (never raises)."""
+        i = self.n
+        if i >= self.capacity:
+            return
+        self.t_plan_s[i] = t_plan
+        self.t_cycle_s[i] = t_cycle
+        self.lateness_s[i] = late
+        if sp is not None:
+            self.setpoint_rad[i] = sp
+        self.measured_rad[i] = meas
+        self.kind[i] = kind
+        self.n = i + 1
+
+
+KIND_TRAJECTORY, KIND_RAMP, KIND_HOLD = 1, 2, 3
+
+
+@dataclass
+class ExecutionResult:
+    """What happened: outcome, reason, the trip (if any) and the cycle log."""
+
+    outcome: Outcome
+    reason: str
+    log: CycleLog
+    control_period_s: float
+    planned_duration_s: float
+    trip_cycle: int | None = None
+    trip_decision: GuardDecision | None = None
+    trajectory_setpoints_after_trip: int = 0
+    stop_ramp_setpoints: int = 0
+    trajectory_setpoints_sent: int = 0
+    rejected_setpoints: int = 0
+
+    def summary(self, q_traj_rad: FloatArray) -> dict[str, Any]:
+        """Tracking error per joint, period jitter and late cycles, as plain data."""
+        lg = self.log
+        n = lg.n
+        t = lg.t_cycle_s[:n]
+        period = np.diff(t)
+        err = np.abs(period - self.control_period_s) if period.size else np.zeros(1)
+        traj_rows = np.flatnonzero(lg.kind[:n] == KIND_TRAJECTORY)
+        # measured at cycle i answers the setpoint of cycle i - 2 (one SYNC to the drive,
+        # one back); compare measured positions with the trajectory they were following
+        track = np.zeros((0, 5))
+        if traj_rows.size > 2:
+            rows = traj_rows[traj_rows >= 2]
+            track = lg.measured_rad[rows] - lg.setpoint_rad[rows - 2]
+            track = track[np.all(np.isfinite(track), axis=1)]
+        achieved = float(t[-1] - t[0]) if n > 1 else 0.0
+        return {
+            "outcome": self.outcome.value,
+            "reason": self.reason,
+            "cycles": n,
+            "planned_duration_s": self.planned_duration_s,
+            "achieved_duration_s": achieved,
+            "tracking_error_max_rad": [float(v) for v in np.max(np.abs(track), axis=0)]
+            if track.size
+            else [0.0] * 5,
+            "tracking_error_rms_rad": [float(v) for v in np.sqrt(np.mean(track**2, axis=0))]
+            if track.size
+            else [0.0] * 5,
+            "period_jitter_s": {
+                "p50": float(np.percentile(err, 50)),
+                "p99": float(np.percentile(err, 99)),
+                "max": float(np.max(err)),
+            },
+            "late_cycles": int(np.sum(lg.lateness_s[:n] > 0.5 * self.control_period_s)),
+            "trajectory_setpoints_sent": self.trajectory_setpoints_sent,
+            "trajectory_setpoints_after_trip": self.trajectory_setpoints_after_trip,
+            "stop_ramp_setpoints": self.stop_ramp_setpoints,
+            "rejected_setpoints": self.rejected_setpoints,
+            "trip_cycle": self.trip_cycle,
+        }
+
+
+class Execution:
+    """One trajectory streamed through the driver's cycle hook.
+
+    ``q_rad`` (K, 5) sampled at ``control_period_s``; ``ramp`` builds the controlled-stop
+    ramp from the trajectory index reached. ``settle_tolerance_rad`` and ``settle_timeout_s``
+    decide when the arm is at the goal after the last setpoint. Thread-safe controls:
+    :meth:`cancel` (controlled stop) and :meth:`estop` (quick stop).
+    """
+
+    def __init__(
+        self,
+        driver: DriverLike,
+        guard: CycleGuard,
+        q_rad: FloatArray,
+        control_period_s: float,
+        ramp: RampFn,
+        *,
+        settle_tolerance_rad: float = 0.005,
+        settle_timeout_s: float = 1.0,
+        on_cycle: Callable[[int, float, FloatArray | None, MeasuredState], None] | None = None,
+    ) -> None:
+        self.driver = driver
+        self.guard = guard
+        self.q = np.asarray(q_rad, dtype=np.float64)
+        self.period_s = control_period_s
+        self.ramp_fn = ramp
+        self.settle_tol = settle_tolerance_rad
+        self.settle_cycles = max(int(settle_timeout_s / control_period_s), 1)
+        self.on_cycle = on_cycle
+        extra = self.settle_cycles + int(5.0 / control_period_s)
+        self.log = CycleLog(self.q.shape[0] + extra)
+        self.phase = Phase.RUNNING
+        self.k = 0
+        self._t0: float | None = None
+        self._ramp: FloatArray | None = None
+        self._ramp_i = 0
+        self._settle_i = 0
+        self._last_sent: FloatArray | None = None
+        self._last_sent_t: float | None = None
+        self._requests: list[tuple[str, str]] = []
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self.result: ExecutionResult | None = None
+        self._counts = {"traj": 0, "after": 0, "ramp": 0, "rejected": 0}
+        self._trip: tuple[int, GuardDecision] | None = None
+        self._outcome: tuple[Outcome, str] | None = None
+        self._stop_kind: Outcome | None = None
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> None:
+        """Install the cycle hook; the next SYNC sends the first setpoint."""
+        self.driver.set_cycle_hook(self._cycle)
+
+    def cancel(self, reason: str = "cancelled by request") -> None:
+        """Controlled stop along the path (thread-safe)."""
+        with self._lock:
+            self._requests.append(("cancel", reason))
+
+    def estop(self, reason: str = "emergency stop requested") -> None:
+        """Quick stop (thread-safe)."""
+        with self._lock:
+            self._requests.append(("estop", reason))
+
+    def wait(self, timeout_s: float | None = None) -> ExecutionResult | None:
+        """Block until the execution ends; None on timeout."""
+        self._done.wait(timeout_s)
+        return self.result
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the trajectory's setpoints sent, 0..1."""
+        return float(min(self.k / max(self.q.shape[0], 1), 1.0))
+
+    # ------------------------------------------------------------------ the cycle
+    def _cycle(self, now_s: float) -> None:
+        if self.phase is Phase.DONE:
+            return
+        if self._t0 is None:
+            self._t0 = now_s
+        i = self.log.n
+        t_plan = self._t0 + i * self.period_s
+        late = now_s - t_plan
+        measured = self.driver.read_state()
+        drive = self.driver.drive_status()
+        fb = self.guard.on_feedback(measured, drive, self._last_sent, now_s, late)
+        with self._lock:
+            requests, self._requests = self._requests, []
+        for request, reason in requests:
+            if request == "estop":
+                fb = GuardDecision(GuardAction.QUICK_STOP, False, reason)
+                self._stop_kind = Outcome.CANCELLED
+            elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
+                fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
+                self._stop_kind = Outcome.CANCELLED
+        if fb.action is GuardAction.QUICK_STOP:
+            self._quick_stop(fb, i, measured, t_plan, now_s, late)
+            return
+        if fb.action is GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
+            self._begin_ramp(fb, i)
+
+        sp, kind = self._next_setpoint()
+        if sp is not None:
+            dec = self.guard.on_setpoint(sp, self._last_sent, self.period_s, now_s)
+            if not dec.send or dec.action is GuardAction.QUICK_STOP:
+                self._counts["rejected"] += 1
+                self._quick_stop(dec, i, measured, t_plan, now_s, late)
+                return
+            self.driver.send_setpoint(sp, now_s)
+            self._last_sent, self._last_sent_t = sp, now_s
+            if kind == KIND_TRAJECTORY:
+                self._counts["traj"] += 1
+                if self._trip is not None:
+                    self._counts["after"] += 1
+            elif kind == KIND_RAMP:
+                self._counts["ramp"] += 1
+            if dec.action is GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
+                self._begin_ramp(dec, i)
+        self.log.add(t_plan, now_s, late, sp, measured.q_rad, kind)
+        if self.on_cycle is not None:
+            self.on_cycle(i, now_s, sp, measured)
+        if self.phase is Phase.SETTLING:
+            self._settle(measured)
+
+    def _next_setpoint(self) -> tuple[FloatArray | None, int]:
+        if self.phase is Phase.RUNNING:
+            sp = self.q[self.k]
+            self.k += 1
+            if self.k >= self.q.shape[0]:
+                self.phase = Phase.SETTLING
+            return sp, KIND_TRAJECTORY
+        if self.phase is Phase.STOP_RAMP:
+            assert self._ramp is not None
+            if self._ramp_i < self._ramp.shape[0]:
+                sp = self._ramp[self._ramp_i]
+                self._ramp_i += 1
+                if self._ramp_i >= self._ramp.shape[0]:
+                    self.phase = Phase.SETTLING
+                return sp, KIND_RAMP
+            self.phase = Phase.SETTLING
+        return None, KIND_HOLD
+
+    def _begin_ramp(self, dec: GuardDecision, i: int) -> None:
+        self._trip = self._trip or (i, dec)
+        try:
+            ramp = np.asarray(self.ramp_fn(max(self.k - 1, 0)), dtype=np.float64)
+        except Exception as exc:  # a broken ramp must still stop the arm
+            self._quick_stop(
+                GuardDecision(GuardAction.QUICK_STOP, False, f"stop ramp failed: {exc!r}"),
+                i,
+                None,
+                float("nan"),
+                float("nan"),
+                float("nan"),
+            )
+            return
+        self._ramp = ramp.reshape(-1, 5)
+        self._ramp_i = 0
+        self.phase = Phase.STOP_RAMP
+        if self._stop_kind is None:
+            self._stop_kind = Outcome.STOPPED_BY_SAFETY
+
+    def _quick_stop(
+        self,
+        dec: GuardDecision,
+        i: int,
+        measured: MeasuredState | None,
+        t_plan: float,
+        now_s: float,
+        late: float,
+    ) -> None:
+        self.driver.quick_stop()
+        self._trip = self._trip or (i, dec)
+        if measured is not None:
+            self.log.add(t_plan, now_s, late, None, measured.q_rad, 0)
+        outcome = self._stop_kind or Outcome.STOPPED_BY_SAFETY
+        self._finish(outcome, dec.reason or "quick stop")
+
+    def _settle(self, measured: MeasuredState) -> None:
+        self._settle_i += 1
+        target = self._last_sent
+        at_rest = (
+            target is not None
+            and measured.ok
+            and bool(np.all(np.abs(measured.q_rad - target) <= self.settle_tol))
+            and (not measured.qd_known or bool(np.all(np.abs(measured.qd_rad_s) < 1e-3)))
+        )
+        if at_rest or self._settle_i >= self.settle_cycles:
+            if self._trip is not None:
+                dec = self._trip[1]
+                self._finish(self._stop_kind or Outcome.STOPPED_BY_SAFETY, dec.reason)
+            elif at_rest:
+                self._finish(Outcome.SUCCEEDED, "trajectory completed; arm at the goal")
+            else:
+                self._finish(Outcome.FAILED, "arm did not settle at the goal within the timeout")
+
+    def _finish(self, outcome: Outcome, reason: str) -> None:
+        self.phase = Phase.DONE
+        self.driver.set_cycle_hook(None)
+        trip_i, trip_dec = self._trip if self._trip is not None else (None, None)
+        self.result = ExecutionResult(
+            outcome=outcome,
+            reason=reason,
+            log=self.log,
+            control_period_s=self.period_s,
+            planned_duration_s=(self.q.shape[0] - 1) * self.period_s,
+            trip_cycle=trip_i,
+            trip_decision=trip_dec,
+            trajectory_setpoints_after_trip=self._counts["after"],
+            stop_ramp_setpoints=self._counts["ramp"],
+            trajectory_setpoints_sent=self._counts["traj"],
+            rejected_setpoints=self._counts["rejected"],
+        )
+        self._done.set()
