@@ -1,0 +1,188 @@
+"""The safety monitor's limits: one validated model, every default documented.
+
+All magic numbers of ``safety/`` live here. Lengths mm, angles rad, times s. The values are
+the monitor's own, independent of the planner's margins (``PlannerParams.margin_mm``) and the
+timing layer's tolerances: the monitor checks what is about to be commanded, and what the
+arm actually does, against these.
+
+Where a CiA 402 object plays the same role in the drive, it is named; the drive's own
+setting is a second, independent layer (``drivers.canopen_driver.CanopenConfig``).
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+CONTROL_PERIOD_S = 0.004
+"""250 Hz, the CiA 402 cyclic-synchronous-position cycle (``planning.timing``'s default)."""
+
+
+class SafetyLimits(BaseModel):
+    """Thresholds of every safety check. Frozen; inconsistent values raise ``ValueError``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    control_period_s: float = Field(
+        CONTROL_PERIOD_S,
+        gt=0,
+        description="Nominal control (SYNC) period, s; the time-based limits below are "
+        "multiples of it by default.",
+    )
+
+    # --- geometry ---------------------------------------------------------------------
+    organ_clearance_hard_mm: float = Field(
+        2.0,
+        ge=0,
+        description="Hard limit on the Euclidean clearance of tip and shaft to any organ and "
+        "of the tip to the cavity wall, mm. Below it a setpoint is never sent and the arm "
+        "quick-stops.",
+    )
+    organ_clearance_warning_mm: float = Field(
+        5.0,
+        ge=0,
+        description="Warning band, mm: the paper's sigma_x (the clearance the planner's "
+        "metric is built to keep). Below it: WARNING, motion continues.",
+    )
+    pivot_error_hard_mm: float = Field(
+        2.0,
+        gt=0,
+        description="Hard limit on the distance from the trocar port to the forceps axis, "
+        "mm. The port tissue (abdominal wall, about 10-12 mm trocar) tolerates little "
+        "lateral motion: a 2 mm lateral displacement already loads the incision, and a "
+        "drifting pivot also moves the shaft off the path the clearance was checked on.",
+    )
+    pivot_error_warning_mm: float = Field(
+        1.0,
+        gt=0,
+        description="Pivot error warning, mm: by construction the planned pivot error is "
+        "below 1e-5 mm, so 1 mm measured means calibration drift or a lagging wrist.",
+    )
+
+    # --- joints -----------------------------------------------------------------------
+    joint_limit_tolerance_rad: float = Field(
+        1e-6,
+        ge=0,
+        description="Tolerance on the position limits for planned and commanded positions, "
+        "rad (numerical only; below encoder resolution).",
+    )
+    measured_joint_limit_tolerance_rad: float = Field(
+        0.005,
+        ge=0,
+        description="Tolerance on the position limits for measured positions, rad: encoder "
+        "quantisation and the drive's position loop overshoot at a limit.",
+    )
+    rate_tolerance: float = Field(
+        0.01,
+        ge=0,
+        lt=1,
+        description="Relative tolerance on planned and commanded velocity, acceleration and "
+        "tip-speed limits (finite differences of samples vs. the continuous limits).",
+    )
+    measured_velocity_tolerance: float = Field(
+        0.2,
+        ge=0,
+        description="Relative tolerance on measured joint velocities (finite differences of "
+        "encoder samples are noisy).",
+    )
+    tip_speed_max_mm_s: float = Field(
+        20.0,
+        gt=0,
+        description="Forceps tip speed limit, mm/s; matches planning.timing's default. "
+        "Pass the value the trajectory was timed with.",
+    )
+    start_state_tolerance_rad: float = Field(
+        0.01,
+        gt=0,
+        description="Per joint, |trajectory start - measured position| at most this, rad "
+        "(MoveIt's allowed_start_tolerance).",
+    )
+    rest_velocity_rad_s: float = Field(
+        1e-3,
+        gt=0,
+        description="A joint is at rest below this speed, rad/s (trajectory ends, at_rest).",
+    )
+
+    # --- following error (drive: 0x6065 window, 0x6066 timeout) ------------------------
+    following_error_window_rad: float = Field(
+        0.02,
+        gt=0,
+        description="|measured - commanded| per joint above this is a following error, rad "
+        "(host-side mirror of 0x6065 following error window).",
+    )
+    following_error_timeout_s: float = Field(
+        3 * CONTROL_PERIOD_S,
+        ge=0,
+        description="A following error lasting this long trips HARD, s (0x6066 following "
+        "error time out). The CSP lag is 1-2 periods, about 1e-3 rad at full speed.",
+    )
+    following_error_hard_rad: float = Field(
+        0.1,
+        gt=0,
+        description="A following error this large trips HARD at once, rad (5 windows).",
+    )
+
+    # --- communication and timing ------------------------------------------------------
+    feedback_age_max_s: float = Field(
+        3 * CONTROL_PERIOD_S,
+        gt=0,
+        description="Feedback watchdog: a joint's last position sample older than this is "
+        "HARD, s (3 control periods).",
+    )
+    heartbeat_age_max_s: float = Field(
+        0.2,
+        gt=0,
+        description="A drive's heartbeat older than this is lost, s (4 x the drives' 50 ms "
+        "producer time, 0x1017); the driver's own heartbeat_lost flag counts too.",
+    )
+    deadline_warning_s: float = Field(
+        CONTROL_PERIOD_S,
+        ge=0,
+        description="A cycle later than this is a WARNING, s (one period).",
+    )
+    deadline_overrun_max_s: float = Field(
+        2 * CONTROL_PERIOD_S,
+        gt=0,
+        description="A cycle later than this is SOFT (controlled stop), s (two periods: a "
+        "setpoint missed twice in a row).",
+    )
+    require_operation_enabled: bool = Field(
+        True,
+        description="A drive not in OPERATION ENABLED is a DRIVE_FAULT (so the monitor can "
+        "only be reset once the drives hold position, enabled).",
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SafetyLimits:
+        for name, value in self:
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{name} = {value} must be finite")
+        if self.organ_clearance_warning_mm < self.organ_clearance_hard_mm:
+            raise ValueError(
+                f"organ_clearance_warning_mm = {self.organ_clearance_warning_mm} mm must be >= "
+                f"organ_clearance_hard_mm = {self.organ_clearance_hard_mm} mm (the warning "
+                "band lies outside the hard limit)"
+            )
+        if self.pivot_error_warning_mm > self.pivot_error_hard_mm:
+            raise ValueError(
+                f"pivot_error_warning_mm = {self.pivot_error_warning_mm} mm must be <= "
+                f"pivot_error_hard_mm = {self.pivot_error_hard_mm} mm"
+            )
+        if self.following_error_hard_rad < self.following_error_window_rad:
+            raise ValueError(
+                f"following_error_hard_rad = {self.following_error_hard_rad} rad must be >= "
+                f"following_error_window_rad = {self.following_error_window_rad} rad"
+            )
+        if self.deadline_overrun_max_s < self.deadline_warning_s:
+            raise ValueError(
+                f"deadline_overrun_max_s = {self.deadline_overrun_max_s} s must be >= "
+                f"deadline_warning_s = {self.deadline_warning_s} s"
+            )
+        if self.feedback_age_max_s < self.control_period_s:
+            raise ValueError(
+                f"feedback_age_max_s = {self.feedback_age_max_s} s must be >= "
+                f"control_period_s = {self.control_period_s} s (feedback arrives once per "
+                "period)"
+            )
+        return self
