@@ -142,6 +142,7 @@ class SimDrive:
         self.stuck = False
         self.sto = False
         self.silent = False
+        self.heartbeat_silent = False
         self.encoder_offset_counts = 0
         self.drop_count = 0
         self.drop_probability = 0.0
@@ -211,7 +212,7 @@ class SimDrive:
 
     def heartbeat(self, now_s: float) -> list[Frame]:
         """The heartbeat frame if one is due at ``now_s`` (period 0x1017 ms)."""
-        if self.heartbeat_ms <= 0 or now_s < self.next_heartbeat_s:
+        if self.heartbeat_ms <= 0 or now_s < self.next_heartbeat_s or self.heartbeat_silent:
             return []
         period_s = self.heartbeat_ms / 1000.0
         self.next_heartbeat_s = (
@@ -933,6 +934,11 @@ class SimArm:
         """The drive stops transmitting anything (heartbeat, TPDO, EMCY, SDO); it keeps running."""
         with self._lock:
             self.drive(node_id).silent = silent
+
+    def silence_heartbeat(self, node_id: int, silent: bool = True) -> None:
+        """Only the drive's heartbeat producer (0x1017) stops; PDOs keep flowing."""
+        with self._lock:
+            self.drive(node_id).heartbeat_silent = silent
 
     def safe_torque_off(self, node_id: int, active: bool = True) -> None:
         """STO input: the drive cannot leave SWITCH ON DISABLED while it is active."""

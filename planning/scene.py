@@ -187,46 +187,31 @@ class Ellipsoid:
         """All three radii equal."""
         return bool(np.ptp(self.radii_mm) == 0.0)
 
-    def surface_distance_mm(self, x_mm: FloatArray, iterations: int = 20) -> FloatArray:
+    def surface_distance_mm(self, x_mm: FloatArray, iterations: int = 120) -> FloatArray:
         """Unsigned Euclidean distance from points (N, 3) to the ellipsoid surface, mm.
 
-        Spheres: ``| |x - c| - r |``. Ellipsoids: Eberly's formulation ("Distance from a
-        point to an ellipse, an ellipsoid, or a hyperellipsoid", 2013): the closest point
-        solves ``F(s) = sum((r_i z_i / (s + r_i))^2) - 1 = 0``, ``F`` convex and
-        decreasing; safeguarded Newton inside the bisection bracket converges
-        quadratically.
+        Spheres: ``| |x - c| - r |``. Ellipsoids: Eberly's method ("Distance from a point to
+        an ellipse, an ellipsoid, or a hyperellipsoid", 2013). With the semi-axes sorted
+        ``e0 >= e1 >= e2`` and the point folded into the first octant, the closest point
+        solves ``F(s) = sum((r_i z_i / (s + r_i))^2) - 1 = 0`` (``r_i = (e_i/e2)^2``,
+        ``z_i = y_i/e_i``), ``F`` convex and decreasing on ``s > -1``; safeguarded Newton
+        inside the bisection bracket, run until every point has converged. A point on the
+        plane of the shortest axis (``y2 = 0``) is Eberly's special case: its root sits on the
+        pole ``s = -1`` and the closest point is found in closed form (or on the ellipse
+        ``x2 = 0``).
         """
         x = np.atleast_2d(x_mm)
         if self.is_sphere:
             return np.asarray(np.abs(np.linalg.norm(x - self.center_mm, axis=1) - self.radii_mm[0]))
         y = np.abs(x - self.center_mm)
-        order = np.argsort(-self.radii_mm)
+        order = np.argsort(-self.radii_mm, kind="stable")
         e = self.radii_mm[order]
         y = y[:, order]
-        z = y / e
-        g = np.einsum("ni,ni->n", z, z) - 1.0
-        r = (e / e[-1]) ** 2
-        rz = r * z
-        lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
-        hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
-        s = hi.copy()
-        for _ in range(iterations):
-            ratio = rz / (s[:, None] + r)
-            f = np.einsum("ni,ni->n", ratio, ratio) - 1.0
-            df = -2.0 * np.einsum("ni,ni->n", ratio, ratio / (s[:, None] + r))
-            lo = np.where(f > 0.0, s, lo)
-            hi = np.where(f > 0.0, hi, s)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                newton = s - f / df
-            inside = (newton > lo) & (newton < hi) & np.isfinite(newton)
-            s_next = np.where(inside, newton, 0.5 * (lo + hi))
-            done = bool(np.all(np.abs(s_next - s) <= 1e-12 * (1.0 + np.abs(s))))
-            s = s_next
-            if done:
-                break
-        closest = r * y / (s[:, None] + r)
-        dist = np.linalg.norm(closest - y, axis=1)
-        return np.asarray(np.where(np.abs(g) < 1e-15, 0.0, dist))
+        dist = _eberly_distance(e, y, iterations)
+        plane = y[:, 2] <= 1e-9 * e[2]
+        if plane.any():
+            dist[plane] = _eberly_plane_case(e, y[plane], iterations)
+        return dist
 
     def signed_distance_mm(self, x_mm: FloatArray) -> FloatArray:
         """Distance to the surface, positive on the free side, (N,), mm."""
@@ -319,6 +304,71 @@ class Ellipsoid:
         d = self.segment_distance_mm(a[cand], b[cand])
         j = int(np.argmin(d))
         return float(d[j]), int(cand[j])
+
+
+def _eberly_root(
+    rz: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray, iterations: int
+) -> FloatArray:
+    """Root of ``sum((rz_i / (s + r_i))^2) = 1`` in ``[lo, hi]`` per row (Eberly's ``F``)."""
+    s = hi.copy()
+    for _ in range(iterations):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = rz / (s[:, None] + r)
+            f = np.einsum("ni,ni->n", ratio, ratio) - 1.0
+            df = -2.0 * np.einsum("ni,ni->n", ratio, ratio / (s[:, None] + r))
+        lo = np.where(f > 0.0, s, lo)
+        hi = np.where(f > 0.0, hi, s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            newton = s - f / df
+        inside = (newton > lo) & (newton < hi) & np.isfinite(newton)
+        s_next = np.where(inside, newton, 0.5 * (lo + hi))
+        done = bool(np.all(np.abs(s_next - s) <= 1e-14 * (1.0 + np.abs(s))))
+        s = s_next
+        if done:
+            break
+    return s
+
+
+def _eberly_distance(e: FloatArray, y: FloatArray, iterations: int) -> FloatArray:
+    """Distance from first-octant points ``y`` (N, k) to the (hyper)ellipse with ``e`` sorted
+    descending; the general case of Eberly's algorithm."""
+    z = y / e
+    g = np.einsum("ni,ni->n", z, z) - 1.0
+    r = (e / e[-1]) ** 2
+    rz = r * z
+    lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
+    hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
+    s = _eberly_root(rz, r, lo, hi, iterations)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        closest = r * y / (s[:, None] + r)
+    out = np.linalg.norm(closest - y, axis=1)
+    return np.asarray(np.where(np.abs(g) < 1e-15, 0.0, out))
+
+
+def _eberly_plane_case(e: FloatArray, y: FloatArray, iterations: int) -> FloatArray:
+    """Points with ``y2 = 0`` (the plane of the shortest semi-axis ``e2``).
+
+    If ``e_i y_i < e_i^2 - e2^2`` for i = 0, 1 and ``d = 1 - sum((e_i y_i/(e_i^2 - e2^2))^2)``
+    is positive, the closest point is ``x_i = e_i^2 y_i/(e_i^2 - e2^2)``, ``x2 = e2 sqrt(d)``;
+    otherwise it lies on the ellipse ``x2 = 0`` (a 2-D Eberly problem).
+    """
+    e2 = e[2]
+    out = np.empty(y.shape[0])
+    denom = e[:2] ** 2 - e2**2
+    numer = e[:2] * y[:, :2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xde = numer / denom
+        ok = np.all(numer < denom, axis=1) & (denom.min() > 0)
+        discr = 1.0 - np.sum(xde**2, axis=1)
+    inner = ok & (discr > 0.0)
+    if inner.any():
+        x01 = e[:2] * xde[inner]
+        x2 = e2 * np.sqrt(discr[inner])
+        out[inner] = np.sqrt(np.sum((x01 - y[inner, :2]) ** 2, axis=1) + x2**2)
+    rest = ~inner
+    if rest.any():
+        out[rest] = _eberly_distance(e[:2], y[rest, :2], iterations)
+    return out
 
 
 class AnalyticScene:

@@ -81,6 +81,30 @@ def test_point_distance_to_an_ellipsoid_is_exact() -> None:
     assert np.max(dense - d) < 0.3
 
 
+@pytest.mark.parametrize(
+    "radii", [(200.0, 200.0, 100.0), (50.0, 20.0, 20.0), (50.0, 60.0, 60.0), (30.0, 60.0, 10.0)]
+)
+def test_distance_near_the_short_axis_plane_is_exact(radii: tuple[float, float, float]) -> None:
+    """Points on or near the plane of the shortest semi-axis (Eberly's special case), inside
+    and outside: the hard case for the root finder."""
+    from scipy.spatial import cKDTree
+
+    e = Ellipsoid("e", "organ", np.array([5.0, -3.0, 2.0]), np.array(radii), "inside")
+    rng = np.random.default_rng(7)
+    ax = int(np.argmin(e.radii_mm))
+    x = e.center_mm + rng.uniform(-1.1, 1.1, size=(1500, 3)) * e.radii_mm
+    x[:, ax] = e.center_mm[ax] + rng.choice([0.0, 1e-12, 1e-7, 1e-4, 1e-2, -1e-3], 1500)
+    d = e.surface_distance_mm(x)
+    u = rng.normal(size=(800_000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dense, _ = cKDTree(e.center_mm + u * e.radii_mm).query(x)
+    assert np.all(d <= dense + 1e-9)
+    assert np.max(dense - d) < 0.5  # the sampling's own resolution
+    # batch-independent: each point alone gives the same answer
+    alone = np.array([e.surface_distance_mm(p[None])[0] for p in x[::30]])
+    assert np.allclose(alone, d[::30], atol=1e-3)
+
+
 def test_segment_distance_matches_dense_sampling() -> None:
     rng = np.random.default_rng(2)
     for radii in ([75.0, 75.0, 75.0], [50.0, 60.0, 20.0]):
