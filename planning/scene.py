@@ -539,7 +539,7 @@ def load_builtin_scene(name: str) -> AnalyticScene:
     return AnalyticScene(SceneSpec.model_validate({"name": name, **data[name]}))
 
 
-MESH_SUFFIXES = (".stl", ".ply", ".obj")
+MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 
 
 def load_scene(name_or_path: str) -> Scene:
@@ -576,4 +576,4 @@ def load_scene(name_or_path: str) -> Scene:
             return AnalyticScene(SceneSpec.model_validate({"name": path.stem, **data}))
         except ValueError as exc:
             raise SceneError(f"scene file {path}: {exc}") from exc
-    raise SceneError(f"scene file {path}: expected .toml, .stl, .ply or .obj")
+    raise SceneError(f"scene file {path}: expected .toml, .stl, .ply, .obj or .off")

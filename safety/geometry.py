@@ -49,9 +49,9 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 
-_PERTURB_MM = 1e-9
-"""Zero coordinates (in the ellipsoid's frame) are moved this far off the symmetry plane so
-Eberly's general case applies; the distance is 1-Lipschitz, so the error is below 2e-9 mm."""
+_PLANE_MM = 1e-9
+"""Coordinates (in the ellipsoid's frame) this close to a symmetry plane count as on it, mm
+(Eberly's special cases); the distance is 1-Lipschitz, so the error is below 2e-9 mm."""
 WORST_TOL_MM = 0.05
 WORST_TOL_FRACTION = 0.1
 """A trajectory's minimum clearance to an ellipsoid is found to within ``WORST_TOL_MM +
@@ -170,6 +170,71 @@ def _sphere_segment_sd(a: Vec3, b: Vec3, c: Vec3, r: float) -> float:
     return math.sqrt(dx * dx + dy * dy + dz * dz) - r
 
 
+def _root(z: tuple[float, ...], r: tuple[float, ...], g: float) -> float:
+    """Root ``w > 0`` of ``sum((r_i z_i / (w + r_i - 1))^2) - 1`` (the last ``r`` is 1).
+
+    ``r_i = (e_i / e_last)^2`` >= 1, ``z_i = y_i / e_i`` > 0, ``g = |z|^2 - 1`` the sign of
+    the point (inside < 0). The function is convex and decreasing on ``w > 0``; the bracket
+    is ``[z_last, 1]`` inside and ``[1, |r z|]`` outside. Newton from the first step off
+    ``w = 1`` lands at or left of the root and then climbs monotonically; bisection guards
+    it. Terminates at relative precision 1e-15 in ``w``.
+    """
+    n = [ri * zi for ri, zi in zip(r, z, strict=True)]
+    a = [ri - 1.0 for ri in r]
+    lo = z[-1]
+    hi = 1.0 if g < 0.0 else math.sqrt(sum(v * v for v in n))
+    if g == 0.0:
+        return 1.0
+    # first Newton step from w = 1 (F = g, F' = -2 sum(z_i^2 / r_i))
+    w = 1.0 + g / (2.0 * sum(zi * zi / ri for zi, ri in zip(z, r, strict=True)))
+    if not lo < w < hi:
+        w = 0.5 * (lo + hi)
+    for _ in range(_NEWTON_MAX_ITER):
+        f, df = -1.0, 0.0
+        for ni, ai in zip(n, a, strict=True):
+            q = ni / (w + ai)
+            f += q * q
+            df -= 2.0 * q * q / (w + ai)
+        if f > 0.0:
+            lo = w
+        elif f < 0.0:
+            hi = w
+        else:
+            return w
+        nxt = w - f / df if df < 0.0 else 0.5 * (lo + hi)
+        if not lo < nxt < hi:
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - w) <= 1e-15 * w or hi - lo <= 1e-15 * lo:
+            return nxt
+        w = nxt
+    return w
+
+
+def _closest3(
+    e0: float, e1: float, e2: float, y0: float, y1: float, y2: float
+) -> tuple[float, float, float]:
+    """Closest surface point, general 3-D case (all ``y_i > 0``), sorted first octant."""
+    r = ((e0 / e2) ** 2, (e1 / e2) ** 2, 1.0)
+    z = (y0 / e0, y1 / e1, y2 / e2)
+    w = _root(z, r, z[0] * z[0] + z[1] * z[1] + z[2] * z[2] - 1.0)
+    # x_i = r_i y_i / (s + r_i) with s = w - 1
+    return r[0] * y0 / (w - 1.0 + r[0]), r[1] * y1 / (w - 1.0 + r[1]), y2 / w
+
+
+def _closest2(e0: float, e1: float, y0: float, y1: float) -> tuple[float, float]:
+    """Closest point on the ellipse ``(x0/e0)^2 + (x1/e1)^2 = 1``, ``e0 >= e1``, ``y >= 0``."""
+    if y1 > _PLANE_MM:
+        r0 = (e0 / e1) ** 2
+        z0, z1 = max(y0, _PLANE_MM) / e0, y1 / e1
+        w = _root((z0, z1), (r0, 1.0), z0 * z0 + z1 * z1 - 1.0)
+        return r0 * max(y0, _PLANE_MM) / (w - 1.0 + r0), y1 / w
+    n0, den0 = e0 * y0, e0 * e0 - e1 * e1
+    if n0 < den0:
+        xd0 = n0 / den0
+        return e0 * xd0, e1 * math.sqrt(max(0.0, 1.0 - xd0 * xd0))
+    return e0, 0.0
+
+
 @dataclass(frozen=True)
 class _Ellipsoid:
     """An axis-aligned ellipsoid in a form for scalar distance queries.
@@ -212,56 +277,43 @@ class _Ellipsoid:
         """Unsigned distance from ``x`` to the surface and the unit outward normal there.
 
         Eberly (2013), "Distance from a point to an ellipse, an ellipsoid, or a
-        hyperellipsoid": the closest point is ``x_i = r_i y_i / (s + r_i)`` (scaled by
-        ``e2``) where ``s`` solves ``F(s) = sum((r_i z_i / (s + r_i))^2) - 1 = 0``, ``F``
-        convex and decreasing on the bracket ``[z2 - 1, 0]`` (inside) or ``[z2 - 1, |r z| -
-        1]`` (outside). Newton from the first step off ``s = 0``, safeguarded by bisection in
-        the bracket, converges monotonically from the left (3-6 iterations typically).
+        hyperellipsoid", in the axes sorted ``e0 >= e1 >= e2`` and the first octant
+        (``y = |x - c|``):
+
+        * general case: the closest point is ``x_i = e_i^2 y_i / (t + e_i^2)`` where ``t``
+          is the root of ``F(t) = sum((e_i y_i / (t + e_i^2))^2) - 1``, convex and decreasing;
+          :func:`_root` solves it in ``w = (t + e_last^2) / e_last^2`` (full relative
+          precision near the pole, where interior points of flat ellipsoids have their root);
+        * ``y2 = 0`` (the point in the plane of the two largest axes): the closest point may
+          leave that plane (Eberly's closed form), else the planar ellipse problem.
+
+        Coordinates below :data:`_PLANE_MM` count as 0 (the distance is 1-Lipschitz: the
+        error is below that).
         """
         c, o = self.center, self.order
         d = (x[0] - c[0], x[1] - c[1], x[2] - c[2])
-        sign = (
-            1.0 if d[o[0]] >= 0.0 else -1.0,
-            1.0 if d[o[1]] >= 0.0 else -1.0,
-            1.0 if d[o[2]] >= 0.0 else -1.0,
-        )
-        y0 = max(abs(d[o[0]]), _PERTURB_MM)
-        y1 = max(abs(d[o[1]]), _PERTURB_MM)
-        y2 = max(abs(d[o[2]]), _PERTURB_MM)
+        y0, y1, y2 = abs(d[o[0]]), abs(d[o[1]]), abs(d[o[2]])
         e0, e1, e2 = self.e
-        r0, r1, _ = self.r
-        z0, z1, z2 = y0 / e0, y1 / e1, y2 / e2
-        g = z0 * z0 + z1 * z1 + z2 * z2 - 1.0
-        n0, n1 = r0 * z0, r1 * z1
-        lo = z2 - 1.0
-        hi = 0.0 if g < 0.0 else math.sqrt(n0 * n0 + n1 * n1 + z2 * z2) - 1.0
-        # first Newton step from s = 0 (F(0) = g, F'(0) = -2 sum(z_i^2 / r_i)): lands at or
-        # left of the root (F convex), after which Newton climbs monotonically.
-        s = g / (2.0 * (z0 * z0 / r0 + z1 * z1 / r1 + z2 * z2))
-        if not lo < s < hi:
-            s = lo
-        for _ in range(_NEWTON_MAX_ITER):
-            q0, q1, q2 = n0 / (s + r0), n1 / (s + r1), z2 / (s + 1.0)
-            f = q0 * q0 + q1 * q1 + q2 * q2 - 1.0
-            if f > 0.0:
-                lo = s
-            elif f < 0.0:
-                hi = s
-            else:
-                break
-            df = -2.0 * (q0 * q0 / (s + r0) + q1 * q1 / (s + r1) + q2 * q2 / (s + 1.0))
-            nxt = s - f / df if df != 0.0 else 0.5 * (lo + hi)
-            if not lo < nxt < hi:
-                nxt = 0.5 * (lo + hi)
-            if abs(nxt - s) <= 1e-14 * (1.0 + abs(s)):
-                s = nxt
-                break
-            s = nxt
-        # closest point in sorted coordinates, unscaled: x_i = r_i y_i / (s + r_i)
-        x0, x1, x2 = r0 * y0 / (s + r0), r1 * y1 / (s + r1), y2 / (s + 1.0)
+        if y2 > _PLANE_MM:
+            x0, x1, x2 = _closest3(e0, e1, e2, max(y0, _PLANE_MM), max(y1, _PLANE_MM), y2)
+        else:
+            x0 = x1 = -1.0
+            x2 = 0.0
+            den0, den1 = e0 * e0 - e2 * e2, e1 * e1 - e2 * e2
+            n0, n1 = e0 * y0, e1 * y1
+            if n0 < den0 and n1 < den1:
+                xd0, xd1 = n0 / den0, n1 / den1
+                disc = 1.0 - xd0 * xd0 - xd1 * xd1
+                if disc > 0.0:
+                    x0, x1, x2 = e0 * xd0, e1 * xd1, e2 * math.sqrt(disc)
+            if x0 < 0.0:
+                x0, x1 = _closest2(e0, e1, y0, y1)
+                x2 = 0.0
         dist = math.sqrt((x0 - y0) ** 2 + (x1 - y1) ** 2 + (x2 - y2) ** 2)
         # outward normal at the closest point: grad of sum((x/e)^2), back to the axes' order
-        g0, g1, g2 = sign[0] * x0 / (e0 * e0), sign[1] * x1 / (e1 * e1), sign[2] * x2 / (e2 * e2)
+        g0 = math.copysign(x0 / (e0 * e0), d[o[0]])
+        g1 = math.copysign(x1 / (e1 * e1), d[o[1]])
+        g2 = math.copysign(x2 / (e2 * e2), d[o[2]])
         gn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
         normal = [0.0, 0.0, 0.0]
         normal[o[0]], normal[o[1]], normal[o[2]] = g0 / gn, g1 / gn, g2 / gn
