@@ -142,6 +142,22 @@ def plot(
         typer.echo(str(p))
 
 
+@app.command(
+    "sim-arm",
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    add_help_option=False,
+)
+def sim_arm(ctx: typer.Context) -> None:
+    """Run the simulated Saroa arm (five CiA 402 drives) on a CAN bus, as its own process.
+
+    Options: --interface socketcan --channel vcan0 [--nodes 1,2,3,4,5] [--duration-s S]
+    [--initial-rad a,b,c,d,e] [--robot FILE] (``saroa sim-arm --help`` lists them).
+    """
+    from drivers.sim_arm import main as sim_main
+
+    raise typer.Exit(sim_main(list(ctx.args)))
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="output folder")] = Path("out"),
