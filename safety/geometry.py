@@ -170,42 +170,42 @@ def _sphere_segment_sd(a: Vec3, b: Vec3, c: Vec3, r: float) -> float:
     return math.sqrt(dx * dx + dy * dy + dz * dz) - r
 
 
-def _root(z: tuple[float, ...], r: tuple[float, ...], g: float) -> float:
-    """Root ``w > 0`` of ``sum((r_i z_i / (w + r_i - 1))^2) - 1`` (the last ``r`` is 1).
+def _root(z0: float, z1: float, z2: float, r0: float, r1: float, g: float) -> float:
+    """Root ``w > 0`` of ``F(w) = sum((r_i z_i / (w + r_i - 1))^2) - 1`` with ``r2 = 1``.
 
-    ``r_i = (e_i / e_last)^2`` >= 1, ``z_i = y_i / e_i`` > 0, ``g = |z|^2 - 1`` the sign of
-    the point (inside < 0). The function is convex and decreasing on ``w > 0``; the bracket
-    is ``[z_last, 1]`` inside and ``[1, |r z|]`` outside. Newton from the first step off
-    ``w = 1`` lands at or left of the root and then climbs monotonically; bisection guards
-    it. Terminates at relative precision 1e-15 in ``w``.
+    ``r_i = (e_i / e2)^2 >= 1``, ``z_i = y_i / e_i >= 0`` (``z2 > 0``), ``g = |z|^2 - 1`` (< 0
+    inside). ``w = s + 1`` in Eberly's scaled parameter ``s``: full relative precision near
+    the pole ``w = 0``, where interior points of flat ellipsoids have their root. ``F`` is
+    convex and decreasing on ``w > 0``; the bracket is ``[z2, 1]`` inside and ``[1, |r z|]``
+    outside. The first Newton step from ``w = 1`` lands at or left of the root, after which
+    Newton climbs monotonically (bisection guards against rounding). 4-6 steps typically;
+    it stops when a step is below the rounding of ``w``. For the planar case pass ``z1 = 0``.
     """
-    n = [ri * zi for ri, zi in zip(r, z, strict=True)]
-    a = [ri - 1.0 for ri in r]
-    lo = z[-1]
-    hi = 1.0 if g < 0.0 else math.sqrt(sum(v * v for v in n))
     if g == 0.0:
         return 1.0
-    # first Newton step from w = 1 (F = g, F' = -2 sum(z_i^2 / r_i))
-    w = 1.0 + g / (2.0 * sum(zi * zi / ri for zi, ri in zip(z, r, strict=True)))
+    n0, n1, a0, a1 = r0 * z0, r1 * z1, r0 - 1.0, r1 - 1.0
+    lo = z2
+    hi = 1.0 if g < 0.0 else math.sqrt(n0 * n0 + n1 * n1 + z2 * z2)
+    w = 1.0 + g / (2.0 * (z0 * z0 / r0 + z1 * z1 / r1 + z2 * z2))
     if not lo < w < hi:
         w = 0.5 * (lo + hi)
     for _ in range(_NEWTON_MAX_ITER):
-        f, df = -1.0, 0.0
-        for ni, ai in zip(n, a, strict=True):
-            q = ni / (w + ai)
-            f += q * q
-            df -= 2.0 * q * q / (w + ai)
+        d0, d1 = w + a0, w + a1
+        q0, q1, q2 = n0 / d0, n1 / d1, z2 / w
+        q0, q1, q2 = q0 * q0, q1 * q1, q2 * q2
+        f = q0 + q1 + q2 - 1.0
         if f > 0.0:
             lo = w
         elif f < 0.0:
             hi = w
         else:
             return w
-        nxt = w - f / df if df < 0.0 else 0.5 * (lo + hi)
+        df = -2.0 * (q0 / d0 + q1 / d1 + q2 / w)
+        nxt = w - f / df
+        if abs(nxt - w) <= 2e-16 * w or hi - lo <= 2e-16 * lo:
+            return min(max(nxt, lo), hi)  # converged (to rounding)
         if not lo < nxt < hi:
             nxt = 0.5 * (lo + hi)
-        if abs(nxt - w) <= 1e-15 * w or hi - lo <= 1e-15 * lo:
-            return nxt
         w = nxt
     return w
 
@@ -214,11 +214,11 @@ def _closest3(
     e0: float, e1: float, e2: float, y0: float, y1: float, y2: float
 ) -> tuple[float, float, float]:
     """Closest surface point, general 3-D case (all ``y_i > 0``), sorted first octant."""
-    r = ((e0 / e2) ** 2, (e1 / e2) ** 2, 1.0)
-    z = (y0 / e0, y1 / e1, y2 / e2)
-    w = _root(z, r, z[0] * z[0] + z[1] * z[1] + z[2] * z[2] - 1.0)
+    r0, r1 = (e0 / e2) ** 2, (e1 / e2) ** 2
+    z0, z1, z2 = y0 / e0, y1 / e1, y2 / e2
+    w = _root(z0, z1, z2, r0, r1, z0 * z0 + z1 * z1 + z2 * z2 - 1.0)
     # x_i = r_i y_i / (s + r_i) with s = w - 1
-    return r[0] * y0 / (w - 1.0 + r[0]), r[1] * y1 / (w - 1.0 + r[1]), y2 / w
+    return r0 * y0 / (w - 1.0 + r0), r1 * y1 / (w - 1.0 + r1), y2 / w
 
 
 def _closest2(e0: float, e1: float, y0: float, y1: float) -> tuple[float, float]:
@@ -226,7 +226,7 @@ def _closest2(e0: float, e1: float, y0: float, y1: float) -> tuple[float, float]
     if y1 > _PLANE_MM:
         r0 = (e0 / e1) ** 2
         z0, z1 = max(y0, _PLANE_MM) / e0, y1 / e1
-        w = _root((z0, z1), (r0, 1.0), z0 * z0 + z1 * z1 - 1.0)
+        w = _root(z0, 0.0, z1, r0, 1.0, z0 * z0 + z1 * z1 - 1.0)
         return r0 * max(y0, _PLANE_MM) / (w - 1.0 + r0), y1 / w
     n0, den0 = e0 * y0, e0 * e0 - e1 * e1
     if n0 < den0:
