@@ -477,9 +477,12 @@ def check_measured(
     else:
         for j in range(N_JOINTS):
             a = ages[j]
-            if math.isnan(a):
-                why = f"{JOINT_NAMES[j]} feedback age is NaN {_at(now)}"
+            if math.isnan(a) or a == -math.inf:
+                why = f"{JOINT_NAMES[j]} feedback age {a} is not a time {_at(now)}"
                 out.add(Check.NON_FINITE, HARD, a, age_max, "s", why, joint=j)
+            elif a < 0.0:
+                why = f"{JOINT_NAMES[j]} feedback age {a * 1e3:.3f} ms is negative {_at(now)}"
+                out.add(Check.CLOCK, HARD, a, 0.0, "s", why, joint=j)
             elif a > age_max:
                 why = (
                     f"{JOINT_NAMES[j]} feedback {a * 1e3:.1f} ms old > {age_max * 1e3:.1f} ms "
@@ -542,7 +545,7 @@ def _drive_checks(
         nid = int(n.node_id)
         jt = j if j < N_JOINTS else None
         hb = float(n.heartbeat_age_s)
-        if n.heartbeat_lost or not hb <= hb_max:
+        if n.heartbeat_lost or not 0.0 <= hb <= hb_max:
             why = (
                 f"node {nid} heartbeat lost (last {hb * 1e3:.0f} ms ago, limit "
                 f"{hb_max * 1e3:.0f} ms) {_at(now)}"

@@ -136,6 +136,7 @@ SEVERITY_TABLE: dict[Check, str] = {
     Check.BUS_ERROR: "SOFT: CAN rx/tx error counters increased since the last cycle",
     Check.DEADLINE: "WARNING late by more than the warning; SOFT late by more than the "
     "maximum overrun",
-    Check.CLOCK: "HARD: time not increasing or not finite at the monitor",
+    Check.CLOCK: "HARD: time not increasing at the monitor, a setpoint step not positive, or "
+    "a negative feedback age",
     Check.STARTUP: "HARD (latched): a freshly constructed monitor holds until reset",
 }
