@@ -18,19 +18,27 @@ Two time-scalings, the first that works:
 1. **Constant deceleration** ``tau-ddot = -beta``: ``tau(t) = tau0 + t - beta t^2 / 2``
    until ``t = 1 / beta``. ``beta`` is the largest value on the grid ``1 / (N T_c)`` (a whole
    number ``N`` of control periods) for which the acceleration bound holds at every half
-   period of the ramp, provided the stop is no longer than :data:`CONSTANT_SLACK` x the
-   second one's.
+   period of the ramp, provided the stop is no longer than :data:`CONSTANT_SLACK` x what
+   the start velocity alone needs.
 2. **Maximal deceleration per period**: in each control period the most negative
-   ``tau-ddot`` the bounds allow at its start (piecewise-constant deceleration, the
-   time-optimal stop along the path up to discretisation). Needed where a constant ``beta``
+   ``tau-ddot`` the bounds allow at its start, middle and end (piecewise-constant
+   deceleration, the time-optimal stop along the path up to discretisation; where a joint
+   is already past the margin, the least-violating ``tau-ddot <= 0``, at worst the
+   trajectory's own scaling). Needed where a constant ``beta``
    is infeasible from the start: a joint already braking at its limit (``q''`` at the limit,
    opposite to ``q'``) leaves no room for any ``beta > 0`` at ``tau-dot = 1``, while a
    moment later, as ``tau-dot`` falls, ``q'' tau-dot^2`` does. On the bladder path at
    t = 3.87 s (q4 at 99 % of its limit) the constant scaling could only ride the trajectory
-   to its end, 6 s; this stops in 0.3 s.
+   to its end, 6 s; this stops in 0.48 s.
 
 If the trajectory's end comes first, the ramp follows it to its end, at rest within the
 limits by construction (and by preflight).
+
+Limits hold for the streamed samples (their second differences, what the drive sees); the
+ramp's continuous model (the Hermite path's ``q''``) can exceed a limit by the
+interpolation error, about 1 %, only where the trajectory itself runs at that limit.
+
+Cost: 1-3 ms (a few hundred Hermite evaluations), once, when the stop begins.
 
 This is what the monitor's ``CONTROLLED_STOP`` means. Each ramp setpoint still goes through
 ``check_setpoint`` and ``SafetyMonitor.gate_setpoint`` before it is sent. A quick stop
@@ -53,9 +61,11 @@ FloatArray = NDArray[np.float64]
 
 ACCEL_MARGIN = 0.95
 """The ramp uses at most this fraction of each joint's acceleration limit (discretisation)."""
-CONSTANT_SLACK = 1.5
-"""The constant-deceleration stop is used if it is at most this many times as long as the
-maximal-deceleration stop (it is simpler: one deceleration, no steps in it)."""
+CONSTANT_SLACK = 2.0
+"""The constant-deceleration stop is used if it takes at most this many times (or 10 periods
+more than) ``n_min``, the periods the start velocity alone needs (``beta <= lim / |q'|``);
+else the maximal-deceleration-per-period stop. (The constant one is simpler: one
+deceleration, no steps in it.)"""
 _TINY_SPEED = 1e-12  # |dq/dtau| below this does not constrain tau-ddot
 
 
@@ -222,21 +232,17 @@ def controlled_stop_ramp(
     lim = accel_margin * amax
     if float(np.max(np.abs(v0[0]))) == 0.0:
         return _at_rest(q0[0], t_now, period, f"at rest at t={t_now:.3f} s: hold")
-    greedy = _greedy(path, t_now, period, lim)
-    if greedy.status is RampStatus.TRAJECTORY_END:
-        return greedy
-    n_max = math.floor(CONSTANT_SLACK * (greedy.t_s.size - 1))
-    constant = _constant(path, t_now, period, lim, n_max)
-    return constant if constant is not None else greedy
+    constant = _constant(path, t_now, period, lim)
+    return constant if constant is not None else _greedy(path, t_now, period, lim)
 
 
-def _constant(
-    path: HermitePath, t_now: float, period: float, lim: FloatArray, n_max: int
-) -> StopRamp | None:
-    """The shortest constant-deceleration ramp of at most ``n_max`` periods, or None."""
+def _constant(path: HermitePath, t_now: float, period: float, lim: FloatArray) -> StopRamp | None:
+    """The shortest constant-deceleration ramp, or None if it needs more than
+    :data:`CONSTANT_SLACK` x ``n_min`` periods (or would pass the trajectory's end)."""
     _, v0, _ = path.evaluate(np.array([t_now]))
     # at the start (tau-dot = 1) the q' term alone needs beta <= lim / |q'|: N >= n_min
     n_min = max(1, math.ceil(float(np.max(np.abs(v0[0]) / lim)) / period - 1e-9))
+    n_max = max(math.floor(CONSTANT_SLACK * n_min), n_min + 10)
     remaining = float(path.t_s[-1]) - t_now
 
     def fits(n: int) -> bool:
@@ -276,11 +282,62 @@ def _constant(
     return StopRamp(RampStatus.OK, reason, period, t_now + tt, qs, d1 * taud, qdd, tau, beta)
 
 
-def _greedy(path: HermitePath, t_now: float, period: float, lim: FloatArray) -> StopRamp:
-    """Per period, the most negative tau-ddot the acceleration bounds allow at its start.
+def _bounds(d1: list[float], d2: list[float], taud: float, lim: list[float]) -> tuple[float, float]:
+    """``tau-ddot`` interval keeping ``|q'' taud^2 + q' tdd| <= lim`` for every joint."""
+    lo, hi = -math.inf, math.inf
+    tt2 = taud * taud
+    for j in range(5):
+        a1 = d1[j]
+        if abs(a1) <= _TINY_SPEED:
+            if abs(d2[j] * tt2) > lim[j]:
+                return math.inf, -math.inf  # no tau-ddot helps this joint
+            continue
+        a2 = d2[j] * tt2
+        b1, b2 = (-lim[j] - a2) / a1, (lim[j] - a2) / a1
+        lo = max(lo, min(b1, b2))
+        hi = min(hi, max(b1, b2))
+    return lo, hi
 
-    A sequential loop (each period depends on the last), so it runs on Python floats: a
-    numpy call per period would cost ~50 us, this ~15 us.
+
+def _least_violation(d1: list[float], d2: list[float], taud: float, lim: list[float]) -> float:
+    """The ``tau-ddot <= 0`` minimising ``max_j |q'' taud^2 + q' tdd| / lim_j``.
+
+    The objective is convex and piecewise linear; its minimum over ``x <= 0`` is at 0 or at a
+    breakpoint (a term's zero, or two terms equal in magnitude): 26 candidates at most.
+    """
+    c = [d2[j] * taud * taud / lim[j] for j in range(5)]
+    d = [d1[j] / lim[j] for j in range(5)]
+
+    def worst(x: float) -> float:
+        return max(abs(c[0] + d[0] * x), abs(c[1] + d[1] * x), abs(c[2] + d[2] * x),
+                   abs(c[3] + d[3] * x), abs(c[4] + d[4] * x))  # fmt: skip
+
+    candidates = [0.0]
+    for i in range(5):
+        if abs(d[i]) > _TINY_SPEED:
+            candidates.append(-c[i] / d[i])
+        for j in range(i + 1, 5):
+            for sgn in (1.0, -1.0):
+                den = d[i] - sgn * d[j]
+                if abs(den) > _TINY_SPEED:
+                    candidates.append((sgn * c[j] - c[i]) / den)
+    best_x, best = 0.0, worst(0.0)
+    for x in candidates:
+        if x < 0.0:
+            w = worst(x)
+            if w < best:
+                best_x, best = x, w
+    return best_x
+
+
+def _greedy(path: HermitePath, t_now: float, period: float, lim: FloatArray) -> StopRamp:
+    """Per period, the most negative tau-ddot the acceleration bounds allow in it.
+
+    The bounds are taken at the period's start, middle and end (the state at the middle and
+    end depends on the choice: one tightening pass, then the choice is halved until the
+    middle and end bounds hold). If no deceleration is allowed at the start (a joint past the margin
+    already), the least-violating ``tau-ddot <= 0`` is used (0: the trajectory's own
+    scaling). A sequential loop on Python floats: ~20 us per period.
     """
     t_list: list[float] = path.t_s.tolist()
     t_end = t_list[-1]
@@ -289,26 +346,41 @@ def _greedy(path: HermitePath, t_now: float, period: float, lim: FloatArray) -> 
     taus, tauds, tdds = [tau], [taud], []
     max_steps = math.ceil((t_end - t_now) / period) + 2
     reached_end = False
+    h = period
+
+    def state(x: float, frac: float) -> tuple[float, float]:
+        dt = frac * h
+        return tau + taud * dt + 0.5 * x * dt * dt, max(0.0, taud + x * dt)
+
+    def allowed(x: float) -> bool:
+        for frac in (0.5, 1.0):  # the start's bound holds by construction
+            tq, tdq = state(x, frac)
+            d1, d2 = path.derivatives_at(tq, t_list)
+            lo, hi = _bounds(d1, d2, tdq, lim_l)
+            if not lo <= x <= hi:
+                return False
+        return True
+
     for _ in range(max_steps):
         d1, d2 = path.derivatives_at(tau, t_list)
-        lo, hi = -math.inf, math.inf
-        tt2 = taud * taud
-        for j in range(5):
-            a1 = d1[j]
-            if abs(a1) <= _TINY_SPEED:
-                continue
-            a2 = d2[j] * tt2
-            b1, b2 = (-lim_l[j] - a2) / a1, (lim_l[j] - a2) / a1
-            lo = max(lo, min(b1, b2))
-            hi = min(hi, max(b1, b2))
-        # the most negative allowed; if the bounds exclude every deceleration (a joint past
-        # the margin already), keep the trajectory's own scaling (tdd = 0: |q''| taud^2 <=
-        # |q''|, within the limits the trajectory was timed to)
-        tdd = lo if lo <= min(hi, 0.0) else 0.0
-        if taud + tdd * period <= 0.0:
-            tdd = -taud / period
-        tau_next = tau + taud * period + 0.5 * tdd * period * period
-        taud = max(0.0, taud + tdd * period)
+        lo, hi = _bounds(d1, d2, taud, lim_l)
+        if lo <= min(hi, 0.0):
+            tdd = lo
+            for frac in (0.5, 1.0):  # tighten by the bounds at the middle and the end
+                tq, tdq = state(max(tdd, -taud / h), frac)
+                m1, m2 = path.derivatives_at(tq, t_list)
+                tdd = max(tdd, _bounds(m1, m2, tdq, lim_l)[0])
+            tdd = min(tdd, 0.0)
+            for _halve in range(30):
+                if allowed(max(tdd, -taud / h)):
+                    break
+                tdd *= 0.5
+        else:
+            tdd = _least_violation(d1, d2, taud, lim_l)
+        if taud + tdd * h <= 0.0:
+            tdd = -taud / h
+        tau_next = tau + taud * h + 0.5 * tdd * h * h
+        taud = max(0.0, taud + tdd * h)
         if tau_next >= t_end:
             reached_end = True
             tau_next = t_end

@@ -282,6 +282,7 @@ def test_setpoint_only_steps_do_not_reset_the_following_error_timer() -> None:
 
 severities = st.sampled_from([None, WARNING, SOFT, HARD])
 step_st = st.tuples(severities, severities, st.booleans())  # setpoint sev, measured sev, at rest
+Step = tuple[Severity | None, Severity | None, bool]
 
 
 def _inputs(sp: Severity | None, me: Severity | None, at_rest: bool) -> MonitorInputs:
@@ -304,7 +305,7 @@ def _inputs(sp: Severity | None, me: Severity | None, at_rest: bool) -> MonitorI
 
 @PROPS
 @given(steps=st.lists(step_st, min_size=1, max_size=40))
-def test_escalation_is_monotonic_and_faults_latch(steps: list[tuple]) -> None:  # type: ignore[type-arg]
+def test_escalation_is_monotonic_and_faults_latch(steps: list[Step]) -> None:
     m = running()
     latched = quick = False
     for k, (sp, me, rest) in enumerate(steps):
@@ -340,7 +341,7 @@ def test_escalation_is_monotonic_and_faults_latch(steps: list[tuple]) -> None:  
     later=st.lists(st.booleans(), min_size=0, max_size=30),
 )
 def test_a_fault_stays_latched_under_clean_inputs_until_reset(
-    fault: tuple,  # type: ignore[type-arg]
+    fault: Step,
     later: list[bool],
 ) -> None:
     m = running()
