@@ -144,6 +144,8 @@ class SimDrive:
         self.silent = False
         self.heartbeat_silent = False
         self.encoder_offset_counts = 0
+        self.drift_rate_rad_s = 0.0
+        self.drift_rad = 0.0
         self.drop_count = 0
         self.drop_probability = 0.0
         self.delay_s = 0.0
@@ -154,7 +156,9 @@ class SimDrive:
     @property
     def position_counts(self) -> int:
         """Position actual value (0x6064): quantised true position plus any encoder offset."""
-        return self.scale.rad_to_counts(self.q_true_rad) + self.encoder_offset_counts
+        return (
+            self.scale.rad_to_counts(self.q_true_rad + self.drift_rad) + self.encoder_offset_counts
+        )
 
     @property
     def q_measured_rad(self) -> float:
@@ -321,6 +325,7 @@ class SimDrive:
         if dt_s <= 0:
             return []
         self.t_sim_s += dt_s
+        self.drift_rad += self.drift_rate_rad_s * dt_s
         frames: list[Frame] = []
         if self.state is S.OPERATION_ENABLED:
             self._track(dt_s)
@@ -934,6 +939,15 @@ class SimArm:
         """The drive stops transmitting anything (heartbeat, TPDO, EMCY, SDO); it keeps running."""
         with self._lock:
             self.drive(node_id).silent = silent
+
+    def drift_joint(self, node_id: int, rate_rad_s: float) -> None:
+        """The joint's reported position drifts at ``rate_rad_s`` and the servo does not
+        correct it (a slip between the servo's motor encoder and the joint encoder that
+        0x6064 reports): measured and commanded part ways, as in a pivot drift."""
+        if not math.isfinite(rate_rad_s):
+            raise InvalidInputError(f"drift rate {rate_rad_s} rad/s must be finite")
+        with self._lock:
+            self.drive(node_id).drift_rate_rad_s = rate_rad_s
 
     def silence_heartbeat(self, node_id: int, silent: bool = True) -> None:
         """Only the drive's heartbeat producer (0x1017) stops; PDOs keep flowing."""

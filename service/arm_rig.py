@@ -7,6 +7,7 @@ tests) and the simulated arm, if any, runs as its own process (``saroa sim-arm``
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import uuid
@@ -136,6 +137,9 @@ def open_rig(
     The bus-load check and every other configuration check happen in ``CanopenConfig``
     before any frame is sent. ``q0_rad`` (5,) is where the simulated arm starts.
     """
+    # CPython hands the GIL over every 5 ms by default; the SYNC cycle, the receive thread and
+    # the simulated drives share one interpreter, so ask for 0.5 ms hand-overs.
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
     cfg = CanopenConfig(
         node_ids=node_ids,
         sync_period_s=1.0 / rate_hz,

@@ -55,7 +55,13 @@ ALLOW = GuardDecision(GuardAction.CONTINUE, True)
 
 
 class CycleGuard(Protocol):
-    """The one place safety checks plug into the loop (``service.safety_shell`` fills it)."""
+    """The one place safety checks plug into the loop (``service.safety_shell`` fills it).
+
+    ``streaming`` is set by the loop each cycle: True while trajectory or stop-ramp
+    setpoints remain to be sent (the arm is not expected to be at rest).
+    """
+
+    streaming: bool
 
     def on_feedback(
         self,
@@ -300,6 +306,7 @@ class Execution:
         late = now_s - t_plan
         measured = self.driver.read_state()
         drive = self.driver.drive_status()
+        self.guard.streaming = self.phase in (Phase.RUNNING, Phase.STOP_RAMP)
         fb = self.guard.on_feedback(measured, drive, self._last_sent, now_s, late)
         with self._lock:
             requests, self._requests = self._requests, []

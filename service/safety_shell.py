@@ -1,0 +1,233 @@
+"""The thin stateful shell that wires the pure safety monitor into the streaming loop.
+
+It implements :class:`service.streamer.CycleGuard`: every cycle it runs
+:func:`safety.checks.check_measured` on the feedback and steps the monitor, then runs
+:func:`safety.checks.check_setpoint` on the setpoint about to go out, steps the monitor
+again and asks :meth:`SafetyMonitor.gate_setpoint`. Only a gated setpoint is sent. It also
+builds the controlled-stop ramp (:func:`safety.stop_ramp.controlled_stop`) and keeps the
+events for the service to publish. Time comes from the loop; the shell reads no clock.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.base import DriveStatus, MeasuredState
+from drivers.canopen_driver import CanopenConfig
+from planning.kinematics import SaroaKinematics
+from planning.scene import Scene
+from planning.timing import Trajectory
+from safety import checks
+from safety.config import SafetyLimits
+from safety.events import SafetyEvent, Severity
+from safety.monitor import Action, MonitorInputs, ResetResult, SafetyMonitor, Verdict
+from safety.stop_ramp import controlled_stop
+from service.planning_job import PlanningContext
+from service.streamer import (
+    KIND_RAMP,
+    KIND_TRAJECTORY,
+    ExecutionResult,
+    GuardAction,
+    GuardDecision,
+)
+
+FloatArray = NDArray[np.float64]
+
+_ACTION = {
+    Action.CONTINUE: GuardAction.CONTINUE,
+    Action.CONTROLLED_STOP: GuardAction.CONTROLLED_STOP,
+    Action.QUICK_STOP: GuardAction.QUICK_STOP,
+    Action.HOLD: GuardAction.QUICK_STOP,  # latched while streaming: stop, do not drift on
+}
+
+
+def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyLimits:
+    """Safety limits for a control period, with timing bounds this host can keep.
+
+    A Python loop on a shared 2-core machine stalls for 2-7 ms now and then (FIELD-NOTES),
+    and with the simulated arm in the same process its answers queue behind the same
+    interpreter; so the feedback watchdog is 6 periods but at least 40 ms, a cycle is
+    SOFT-late past 4 periods (at least 30 ms) and a warning past 2 periods. The driver's own
+    watchdog (50 ms) and the drives' SYNC-loss (50 ms) and host-heartbeat (0x1016, 250 ms)
+    reactions stand behind these.
+    """
+    return SafetyLimits(
+        control_period_s=control_period_s,
+        tip_speed_max_mm_s=tip_speed_max_mm_s,
+        feedback_age_max_s=max(6 * control_period_s, 0.040),
+        deadline_warning_s=2 * control_period_s,
+        deadline_overrun_max_s=max(4 * control_period_s, 0.030),
+    )
+
+
+class SafetyShell:
+    """Safety monitor + checks for one scene and arm set-up, fed by the loop."""
+
+    def __init__(
+        self,
+        kin: SaroaKinematics,
+        scene: Scene,
+        limits: SafetyLimits,
+        *,
+        t_s: float,
+        on_event: Callable[[SafetyEvent], None] | None = None,
+    ) -> None:
+        self.kin = kin
+        self.scene = scene
+        self.limits = limits
+        self.monitor = SafetyMonitor(limits, t_s=t_s)
+        self.on_event = on_event
+        self.events: collections.deque[SafetyEvent] = collections.deque(maxlen=512)
+        self.trips: list[SafetyEvent] = []
+        self.streaming = False
+        self._prev_drive: DriveStatus | None = None
+        self._last_measured_q: FloatArray | None = None
+        self._prev_sp_qd: FloatArray | None = None
+        self._lock = threading.Lock()
+
+    @classmethod
+    def for_context(
+        cls,
+        ctx: PlanningContext,
+        control_period_s: float,
+        tip_speed_max_mm_s: float,
+        *,
+        t_s: float = 0.0,
+        on_event: Callable[[SafetyEvent], None] | None = None,
+    ) -> SafetyShell:
+        """The shell for a planning context (its kinematics and scene)."""
+        limits = timing_limits(control_period_s, tip_speed_max_mm_s)
+        return cls(ctx.kin, ctx.scene, limits, t_s=t_s, on_event=on_event)
+
+    # ------------------------------------------------------------------ before motion
+    def preflight(
+        self, traj: Trajectory, measured_q_rad: FloatArray, t0_s: float
+    ) -> checks.PreflightReport:
+        """Verify the whole timed trajectory against the measured start state."""
+        return checks.preflight(traj, self.kin, self.scene, self.limits, measured_q_rad, t0_s)
+
+    @staticmethod
+    def preflight_json(report: checks.PreflightReport) -> dict[str, Any]:
+        """A preflight report as plain data."""
+        return {
+            "ok": report.ok,
+            "reason": report.reason,
+            "n_samples": report.n_samples,
+            "events": [e.to_json() for e in report.events],
+            "worst": {c.value: w.describe() for c, w in report.worst.items()},
+        }
+
+    def reset(self, measured: MeasuredState, drive: DriveStatus, t_s: float) -> ResetResult:
+        """Clear a latched fault if the arm's current inputs are clean and it is at rest."""
+        self.on_feedback(measured, drive, None, t_s, 0.0)
+        return self.monitor.reset(t_s)
+
+    # ------------------------------------------------------------------ CycleGuard
+    def on_feedback(
+        self,
+        measured: MeasuredState,
+        drive: DriveStatus,
+        commanded_q_rad: FloatArray | None,
+        t_s: float,
+        lateness_s: float,
+    ) -> GuardDecision:
+        """check_measured, then one monitor step."""
+        ev = checks.check_measured(
+            measured,
+            commanded_q_rad,
+            drive,
+            self.kin,
+            self.scene,
+            self.limits,
+            t_s,
+            lateness_s,
+            prev_drive=self._prev_drive,
+        )
+        self._prev_drive = drive
+        if measured.ok:
+            self._last_measured_q = np.asarray(measured.q_rad, dtype=np.float64)
+        rest = (not self.streaming) and checks.at_rest(measured, self.limits)
+        verdict = self.monitor.step(MonitorInputs(measured_events=ev, at_rest=rest), t_s)
+        return self._decide(verdict, send=True)
+
+    def on_setpoint(
+        self, q_rad: FloatArray, prev_q_rad: FloatArray | None, dt_s: float, t_s: float
+    ) -> GuardDecision:
+        """check_setpoint, one monitor step, then the gate."""
+        prev = prev_q_rad if prev_q_rad is not None else self._last_measured_q
+        ev = checks.check_setpoint(
+            q_rad,
+            prev,
+            dt_s,
+            self.kin,
+            self.scene,
+            self.limits,
+            t_s,
+            prev_qd_rad_s=self._prev_sp_qd,
+        )
+        verdict = self.monitor.step(MonitorInputs(setpoint_events=ev, setpoint_q_rad=q_rad), t_s)
+        send = self.monitor.gate_setpoint(q_rad)
+        if send and prev is not None and dt_s > 0:
+            self._prev_sp_qd = (np.asarray(q_rad) - np.asarray(prev)) / dt_s
+        return self._decide(verdict, send=send)
+
+    def _decide(self, verdict: Verdict, *, send: bool) -> GuardDecision:
+        for e in verdict.events:
+            if e.severity >= Severity.WARNING:
+                self.events.append(e)
+                if self.on_event is not None:
+                    self.on_event(e)
+        if verdict.entered and verdict.cause is not None and self.monitor.latched:
+            self.trips.append(verdict.cause)
+        action = _ACTION[verdict.action]
+        reason = verdict.cause.reason if verdict.cause is not None else verdict.reason
+        return GuardDecision(action, send, reason, verdict.events)
+
+    # ------------------------------------------------------------------ ramp and reports
+    def stop_ramp_for(self, traj: Trajectory) -> Callable[[int], FloatArray]:
+        """The controlled-stop ramp from trajectory index ``k`` (rows after the current one)."""
+        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+
+        def ramp(k: int) -> FloatArray:
+            t_now = float(traj.t_s[min(k, len(traj.t_s) - 1)])
+            r = controlled_stop(traj, t_now, qdd_max)
+            if not r.ok:
+                raise RuntimeError(f"controlled stop ramp: {r.reason}")
+            return np.asarray(r.q_rad[1:])
+
+        return ramp
+
+    def first_trip_json(self) -> dict[str, Any] | None:
+        """The first trip of the latest execution (not the startup latch), as JSON."""
+        for e in self.trips:
+            if e.check.value != "startup":
+                return e.to_json()
+        return None
+
+    def allowed_after_trip_counts(
+        self, config: CanopenConfig, result: ExecutionResult
+    ) -> list[set[int]]:
+        """Per joint, the RPDO targets that may legitimately appear after a trip: the held
+        last trajectory setpoint and every stop-ramp setpoint (in encoder counts)."""
+        lg = result.log
+        n = lg.n
+        trip = result.trip_cycle if result.trip_cycle is not None else n
+        rows: list[int] = []
+        before = np.flatnonzero(lg.kind[: min(trip + 1, n)] == KIND_TRAJECTORY)
+        if before.size:
+            rows.append(int(before[-1]))
+        rows.extend(int(i) for i in np.flatnonzero(lg.kind[:n] == KIND_RAMP))
+        out: list[set[int]] = [set() for _ in range(5)]
+        for i in rows:
+            for j in range(5):
+                v = float(lg.setpoint_rad[i, j])
+                if math.isfinite(v):
+                    out[j].add(config.scales[j].rad_to_counts(v, quantity="setpoint"))
+        return out
