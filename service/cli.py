@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Any, NoReturn
@@ -140,6 +141,88 @@ def plot(
         fail(str(exc))
     for p in paths:
         typer.echo(str(p))
+
+
+@app.command()
+def run(
+    scene: SceneOpt = "bladder",
+    start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm")] = None,
+    goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
+    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = 250.0,
+    planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
+    inject: Annotated[
+        str | None,
+        typer.Option(help="fault to inject: " + ", ".join(f.value for f in _faults())),
+    ] = None,
+    inject_at: Annotated[float, typer.Option("--inject-at", help="seconds into the motion")] = 1.0,
+    interface: Annotated[str, typer.Option(help="python-can interface")] = "virtual",
+    channel: Annotated[str | None, typer.Option(help="CAN channel (socketcan: vcan0)")] = None,
+    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = 20.0,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Plan, time and stream to the arm (the in-process simulated arm by default)."""
+    from service.run_job import Fault
+    from service.run_job import run as run_job
+
+    try:
+        if planner not in ("joint", "position"):
+            raise BadInput(f"--planner must be joint or position, got {planner!r}")
+        if not (0.0 < rate <= 1000.0):
+            raise BadInput(f"--rate {rate} Hz must be in (0, 1000]")
+        fault = None
+        if inject is not None:
+            try:
+                fault = Fault(inject)
+            except ValueError:
+                raise BadInput(
+                    f"--inject {inject!r} is not one of {', '.join(f.value for f in Fault)}"
+                ) from None
+        if not (inject_at >= 0.0 and math.isfinite(inject_at)):
+            raise BadInput(f"--inject-at {inject_at} s must be >= 0")
+        ctx = PlanningContext.open(scene)
+        d = ctx.scene.export()
+        s = parse_point_mm(start, "--start") if start else np.asarray(d["default_start_mm"], float)
+        g = parse_point_mm(goal, "--goal") if goal else np.asarray(d["default_goal_mm"], float)
+        report = run_job(
+            ctx,
+            s,
+            g,
+            planner=planner,
+            rate_hz=rate,
+            inject=fault,
+            inject_at_s=inject_at,
+            interface=interface,
+            channel=channel,
+            tip_speed_max_mm_s=tip_speed,
+        )
+    except BadInput as exc:
+        fail(str(exc))
+    except Exception as exc:  # bus unavailable, drive not enabling, ...: one line, exit 1
+        fail(f"{type(exc).__name__}: {exc}", code=1)
+    data = report.data
+    if as_json:
+        emit_json(data)
+    else:
+        typer.echo(f"{data['status']}: {data.get('reason', '')}")
+        for key in (
+            "planned_duration_s",
+            "achieved_duration_s",
+            "late_cycles",
+            "trajectory_setpoints_after_trip",
+            "stop_ramp_setpoints",
+        ):
+            if key in data:
+                typer.echo(f"  {key}: {data[key]}")
+        if data.get("safety_event"):
+            typer.echo(f"  safety event: {data['safety_event']['reason']}")
+    if data["status"] not in ("succeeded", "stopped_by_safety"):
+        raise typer.Exit(1)
+
+
+def _faults() -> list[Any]:
+    from service.run_job import Fault
+
+    return list(Fault)
 
 
 @app.command(

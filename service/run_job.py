@@ -86,9 +86,10 @@ class Injector:
     def _into_organ(self, q_rest: FloatArray) -> FloatArray:
         """Bend the rest of the stream toward a configuration 10 mm inside the nearest organ.
 
-        ``q(t) = (1 - w) q_traj(t) + w q_bad`` on q1..q3 (q4, q5 from f, g) with ``w`` a quintic smooth step over 6 s, so
-        velocity and acceleration stay continuous and within limits: the first setpoint that
-        breaks a limit is the one that enters the organ clearance margin.
+        ``q(t) = (1 - w) q_traj(t) + w q_bad`` on q1..q3 (q4, q5 from f, g), ``w`` a quintic
+        smooth step slow enough that velocity and acceleration stay continuous and within
+        limits: the first setpoint that breaks a limit is the one that enters the organ
+        clearance margin.
         """
         q_now = q_rest[0]
         tip, _, _ = self.kin.forward5(q_now[None])
@@ -247,8 +248,14 @@ def run(
     tip_speed_max_mm_s: float = 20.0,
     inject: Fault | None = None,
     inject_at_s: float = 1.0,
+    interface: str = "virtual",
+    channel: str | None = None,
 ) -> RunReport:
-    """The whole ``saroa run``; raises :class:`BadInput` for requests that cannot start."""
+    """The whole ``saroa run``; raises :class:`BadInput` for requests that cannot start.
+
+    On ``interface="virtual"`` the simulated arm runs in this process; on any other
+    interface the arm (real, or ``saroa sim-arm``) must already be on ``channel``.
+    """
     # the organ-bound row bends a trajectory toward an organ; timing it at half speed and
     # acceleration (velocity scaling also scales the tip-speed limit) leaves room for the
     # bend, so the organ check, not a rate check, is what trips
@@ -265,7 +272,14 @@ def run(
         acceleration_scaling=slow,
     )
     try:
-        rig = open_rig(ctx.robot, rate_hz=rate_hz, q0_rad=traj.q_rad[0])
+        rig = open_rig(
+            ctx.robot,
+            rate_hz=rate_hz,
+            q0_rad=traj.q_rad[0],
+            interface=interface,
+            channel=channel,
+            simulated_arm=interface == "virtual",
+        )
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     try:
