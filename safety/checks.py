@@ -276,9 +276,24 @@ def _all_finite(xs: list[float]) -> bool:
     return all(x - x == 0.0 for x in xs)
 
 
+_NAMES: dict[Any, str] = {}
+
+
+def _name(value: Any) -> str:
+    """``value.name`` (an enum member's), memoised: enum attribute access costs ~0.5 us."""
+    try:
+        return _NAMES[value]
+    except KeyError:
+        name = str(getattr(value, "name", value))
+        if len(_NAMES) < 1024:
+            _NAMES[value] = name
+        return name
+    except TypeError:  # unhashable: no memo
+        return str(getattr(value, "name", value))
+
+
 def _status_ok(status: Any) -> bool:
-    name = getattr(status, "name", None)
-    return name == "OK" if name is not None else bool(getattr(status, "ok", False))
+    return _name(status) == "OK"
 
 
 # --------------------------------------------------------------------------- per-cycle
@@ -535,7 +550,7 @@ def _drive_checks(
 ) -> None:
     """Heartbeat, EMCY, drive faults, bus errors of a ``DriveStatus``-like value."""
     now = out.t_s
-    n_hard = sum(1 for e in out.events if e.severity is HARD)
+    n_before = len(out.events)
     nodes = drive.nodes
     if len(nodes) != N_JOINTS:
         why = f"{len(nodes)} drives reported, expected {N_JOINTS} {_at(now)}"
@@ -565,7 +580,7 @@ def _drive_checks(
         if n.emcy_active:
             why = f"node {nid} EMCY active {_at(now)}"
             out.add(Check.EMCY, HARD, 1.0, 0.0, "flag", why, joint=jt, node_id=nid)
-        state = getattr(n.cia402_state, "name", str(n.cia402_state))
+        state = _name(n.cia402_state)
         if n.fault:
             why = f"node {nid} drive fault (state {state}) {_at(now)}"
             out.add(Check.DRIVE_FAULT, HARD, 1.0, 0.0, "flag", why, joint=jt, node_id=nid)
@@ -573,7 +588,7 @@ def _drive_checks(
             why = f"node {nid} not OPERATION ENABLED (state {state}) {_at(now)}"
             out.add(Check.DRIVE_FAULT, HARD, 0.0, 1.0, "flag", why, joint=jt, node_id=nid)
     if prev is not None:
-        newest = max((float(r.t_s) for r in prev.emcy), default=-math.inf)
+        newest = max((float(r.t_s) for r in prev.emcy), default=-math.inf) if drive.emcy else 0.0
         for r in drive.emcy:
             if float(r.t_s) > newest:
                 nid = int(r.node_id)
@@ -594,7 +609,7 @@ def _drive_checks(
     if drive.watchdog_tripped:
         why = f"driver watchdog tripped ({drive.reason}) {_at(now)}"
         out.add(Check.DRIVE_FAULT, HARD, 1.0, 0.0, "flag", why)
-    if drive.fault and sum(1 for e in out.events if e.severity is HARD) == n_hard:
+    if drive.fault and not any(e.severity is HARD for e in out.events[n_before:]):
         why = f"drives report a fault: {drive.reason} {_at(now)}"
         out.add(Check.DRIVE_FAULT, HARD, 1.0, 0.0, "flag", why)
 

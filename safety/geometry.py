@@ -58,8 +58,10 @@ WORST_TOL_FRACTION = 0.1
 WORST_TOL_FRACTION * (minimum - hard limit)``: exact where it matters, cheap far away."""
 _NEWTON_MAX_ITER = 60
 _SEGMENT_MAX_ITER = 60
-_SEGMENT_T_TOL = 1e-7
-"""Stop the shaft-minimum search when the bracket on the segment parameter is this narrow."""
+_SEGMENT_T_TOL = 1e-5
+"""Stop the shaft-minimum search when the bracket on the segment parameter is this narrow:
+the distance is smooth at its minimum, so the error is ~f'' tol^2 / 2, below 1e-6 mm for a
+300 mm shaft passing an organ of 20 mm radius."""
 
 
 class KinematicsLike(Protocol):
@@ -338,29 +340,37 @@ class _Ellipsoid:
         return (-dist if inside else dist), slope
 
     def segment_signed_distance(self, a: Vec3, b: Vec3) -> float:
-        """Minimum organ signed distance over the segment a -> b, mm (exact to ~1e-9 mm).
+        """Minimum organ signed distance over the segment a -> b, mm (to ~1e-7 mm).
 
         The signed distance to a convex body is convex, its gradient the outward unit normal
         at the closest surface point; along the segment its derivative ``n . (b - a)`` is
-        increasing, so the minimum is at an end or at the derivative's root, found by a
-        bracketing search (Illinois regula falsi, bisection when it stalls).
+        increasing, so the minimum is at an end or at the derivative's root. The ``b`` end
+        (the tip) is tried first, then ``a`` (the port); an interior minimum is bracketed
+        from the scaled-space closest point (the segment's smallest ellipsoidal radius,
+        closed form) and found by Illinois regula falsi (bisection when it stalls). Returns
+        the smallest distance evaluated, within ~1e-7 mm above the minimum.
         """
         if self.sphere:
             return _sphere_segment_sd(a, b, self.center, self.e[0])
         ab = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
-        f0, g0 = self._sd_and_slope(a, ab, 0.0)
-        if g0 >= 0.0:
-            return f0
         f1, g1 = self._sd_and_slope(a, ab, 1.0)
         if g1 <= 0.0:
             return f1
+        f0, g0 = self._sd_and_slope(a, ab, 0.0)
+        if g0 >= 0.0:
+            return f0
         best = min(f0, f1)
         t0, t1 = 0.0, 1.0
+        # first guess: where the segment comes nearest the centre in the scaled space
+        c, rr = self.center, self.radii
+        sa = ((a[0] - c[0]) / rr[0], (a[1] - c[1]) / rr[1], (a[2] - c[2]) / rr[2])
+        sab = (ab[0] / rr[0], ab[1] / rr[1], ab[2] / rr[2])
+        den = sab[0] * sab[0] + sab[1] * sab[1] + sab[2] * sab[2]
+        t = -(sa[0] * sab[0] + sa[1] * sab[1] + sa[2] * sab[2]) / den if den > 0.0 else 0.5
+        if not 0.0 < t < 1.0:
+            t = 0.5
         side = 0
         for _ in range(_SEGMENT_MAX_ITER):
-            t = (t0 * g1 - t1 * g0) / (g1 - g0)
-            if not t0 < t < t1 or t1 - t0 < 4 * _SEGMENT_T_TOL:
-                t = 0.5 * (t0 + t1)
             f, g = self._sd_and_slope(a, ab, t)
             best = min(best, f)
             if g > 0.0:
@@ -377,6 +387,9 @@ class _Ellipsoid:
                 break
             if t1 - t0 <= _SEGMENT_T_TOL:
                 break
+            t = (t0 * g1 - t1 * g0) / (g1 - g0)
+            if not t0 < t < t1:
+                t = 0.5 * (t0 + t1)
         return best
 
     # --- cheap bounds, closed form --------------------------------------------------------

@@ -199,6 +199,20 @@ def _monitor_event(
     )
 
 
+def _as_key(q_rad: ArrayLike) -> list[float] | None:
+    """Five finite floats as a list (for exact comparison), or None."""
+    try:
+        if isinstance(q_rad, np.ndarray):
+            q: list[float] = q_rad.astype(np.float64, copy=False).reshape(-1).tolist()
+        else:
+            q = [float(v) for v in np.asarray(q_rad, dtype=np.float64).reshape(-1)]
+    except (TypeError, ValueError):
+        return None
+    if len(q) != len(JOINT_NAMES) or not all(v - v == 0.0 for v in q):
+        return None
+    return q
+
+
 class SafetyMonitor:
     """The pure safety state machine; see the module docstring.
 
@@ -224,8 +238,12 @@ class SafetyMonitor:
         self._last_inputs: MonitorInputs | None = None
         self._last_inputs_t_s = -math.inf
         self._last_events: tuple[SafetyEvent, ...] = ()
-        self._gate_q: tuple[float, ...] | None = None
+        self._gate_q: list[float] | None = None
         self._fe_since: list[float | None] = [None] * len(JOINT_NAMES)
+
+    @property
+    def _fe_pending(self) -> bool:
+        return any(s is not None for s in self._fe_since)
 
     # ------------------------------------------------------------------ queries
     @property
@@ -251,11 +269,7 @@ class SafetyMonitor:
         """
         if self._gate_q is None or self._state not in MOVING_ALLOWED:
             return False
-        try:
-            q = tuple(float(v) for v in np.asarray(q_rad, dtype=np.float64).reshape(-1))
-        except (TypeError, ValueError):
-            return False
-        return q == self._gate_q and all(math.isfinite(v) for v in q)
+        return _as_key(q_rad) == self._gate_q
 
     # ------------------------------------------------------------------ step
     def step(self, inputs: MonitorInputs, t_s: float) -> Verdict:
@@ -281,12 +295,21 @@ class SafetyMonitor:
             )
         else:
             self._last_t_s = t_s
-        if inputs.measured_events is not None and math.isfinite(t_s):
-            events.extend(self._following_error_persistence(inputs.measured_events, t_s))
+        measured = inputs.measured_events
+        if measured is not None and math.isfinite(t_s) and (measured or self._fe_pending):
+            events.extend(self._following_error_persistence(measured, t_s))
 
-        worst = max((e.severity for e in events), default=None)
-        hard = [e for e in events if e.severity is Severity.HARD]
-        soft = [e for e in events if e.severity is Severity.SOFT]
+        worst: Severity | None = None
+        hard: list[SafetyEvent] = []
+        soft: list[SafetyEvent] = []
+        for e in events:
+            sev = e.severity
+            if sev is Severity.HARD:
+                hard.append(e)
+            elif sev is Severity.SOFT:
+                soft.append(e)
+            if worst is None or sev > worst:
+                worst = sev
         if hard:
             if self._state is not MonitorState.QUICK_STOPPED:
                 self._latch(MonitorState.QUICK_STOPPED, hard[0])
@@ -299,18 +322,10 @@ class SafetyMonitor:
             # the controlled stop is over (SOFT findings may persist): hold, latched
             self._state = MonitorState.HOLDING_FAULT
 
-        # the gate: only the setpoint checked in this step, only if its check was not HARD
-        sp_hard = any(e.severity is Severity.HARD for e in (inputs.setpoint_events or ()))
+        # the gate: only the setpoint checked in this step, only if nothing was HARD
         self._gate_q = None
-        if inputs.setpoint_events is not None and inputs.setpoint_q_rad is not None and not sp_hard:
-            try:
-                q = np.asarray(inputs.setpoint_q_rad, dtype=np.float64).reshape(-1)
-                if q.shape == (len(JOINT_NAMES),):
-                    self._gate_q = tuple(float(v) for v in q)
-            except (TypeError, ValueError):
-                self._gate_q = None
-        if hard:
-            self._gate_q = None
+        if not hard and inputs.setpoint_events is not None and inputs.setpoint_q_rad is not None:
+            self._gate_q = _as_key(inputs.setpoint_q_rad)
 
         self._last_inputs = inputs
         self._last_inputs_t_s = t_s if math.isfinite(t_s) else -math.inf
@@ -414,7 +429,7 @@ class SafetyMonitor:
                 refuse.append(f"fault condition persists: {bad[0].reason}{more}")
             if not inputs.at_rest:
                 refuse.append("arm not reported at rest")
-        if any(s is not None for s in self._fe_since):
+        if self._fe_pending:
             refuse.append("a following error is pending")
         if refuse:
             return ResetResult(False, "reset refused: " + "; ".join(refuse), self._state)
