@@ -9,9 +9,11 @@ setpoint), or on the host (a stall of the cycle thread).
 
 from __future__ import annotations
 
+import contextlib
 import enum
+import gc
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,6 +79,8 @@ class Injector:
         """Setpoint faults are baked into the stream the loop will try to send."""
         q = self.traj_q.copy()
         k = min(self.at_cycle, q.shape[0] - 1)
+        if self.fault in (Fault.NAN_SETPOINT, Fault.ORGAN_SETPOINT):
+            self.injected_cycle = k  # one sample per cycle: sample k goes out in cycle k
         if self.fault is Fault.NAN_SETPOINT:
             q[k:, 1] = np.nan
         elif self.fault is Fault.ORGAN_SETPOINT:
@@ -112,12 +116,12 @@ class Injector:
         q_bad = res.q5d_rad[0]
         if not np.all(np.isfinite(q_bad)):
             q_bad = q_now + np.array([0.0, 0.0, 0.0, 0.0, 0.3])
-        # the quintic step's peak rate is 1.875 / T: keep the added tip speed near 5 mm/s;
+        # the quintic step's peak rate is 1.875 / T: keep the added tip speed under 8 mm/s;
         # the stream is extended (holding the trajectory's end) until the bend is complete
         # (run() times this row's trajectory at half the tip-speed limit)
         tips_rest = self.kin.tip_mm(q_rest[:, :3])
         reach_mm = float(np.max(np.linalg.norm(tips_rest - target_tip, axis=1)))
-        blend_s = max(10.0, 1.875 * reach_mm / 5.0)
+        blend_s = max(6.0, 1.875 * reach_mm / 8.0)
         n = max(q_rest.shape[0], int(blend_s / self.period_s) + 1)
         q_rest = np.vstack([q_rest, np.repeat(q_rest[-1:], n - q_rest.shape[0], axis=0)])
         x = np.clip(np.arange(n) * self.period_s / blend_s, 0.0, 1.0)[:, None]
@@ -227,14 +231,28 @@ def execute_on_rig(
         shell.stop_ramp_for(traj),
         on_cycle=on_cycle,
     )
-    ex.start()
-    limit = timeout_s if timeout_s is not None else traj.duration_s + 10.0
-    result = ex.wait(limit)
-    if result is None:
-        ex.estop("execution timed out")
-        result = ex.wait(2.0)
+    with gc_frozen():
+        ex.start()
+        limit = timeout_s if timeout_s is not None else traj.duration_s + 10.0
+        result = ex.wait(limit)
+        if result is None:
+            ex.estop("execution timed out")
+            result = ex.wait(2.0)
     assert result is not None
     return result
+
+
+@contextlib.contextmanager
+def gc_frozen() -> Iterator[None]:
+    """Freeze the heap for the motion: a full collection of a large heap holds the GIL, and
+    so pauses the SYNC cycle, for tens of milliseconds. Frozen objects are never scanned,
+    so the collections that still run during the motion only see new objects. (No
+    ``gc.collect()`` here: that full collection is exactly the pause to avoid.)"""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def run(
@@ -337,6 +355,18 @@ def _run_on(
         injector.heal()
     final = settle(rig, 2.0)
     counts = rig.sniffer.counts() if rig.sniffer is not None else {}
+    sim_drives = []
+    if rig.sim is not None:
+        for node in rig.config.node_ids:
+            drv = rig.sim.drive(node)
+            sim_drives.append(
+                {
+                    "node_id": node,
+                    "state": drv.state.value,
+                    "host_heartbeat_lost": bool(drv.host_heartbeat_lost),
+                    "emcy_codes": [f"0x{e.error_code:04X}" for e in drv.emcy_sent],
+                }
+            )
     status = result.outcome.value
     data: dict[str, Any] = {
         **base,
@@ -357,10 +387,13 @@ def _run_on(
         "injected": None if inject is None else inject.value,
         "inject_at_s": None if inject is None else inject_at_s,
         "cycles_to_reaction": None,
+        "trip_cycle": result.trip_cycle,
+        "injected_cycle": None if injector is None else injector.injected_cycle,
         "trajectory_setpoints_after_trip": 0,
         "stop_ramp_setpoints": result.stop_ramp_setpoints,
         "final_joint_velocities_rad_s": [float(v) for v in final.qd_rad_s],
         "final_joint_positions_rad": [float(v) for v in final.q_rad],
+        "sim_drives": sim_drives,
     }
     injected = injector.injected_cycle if injector is not None else None
     if injected is not None and result.trip_cycle is not None:
