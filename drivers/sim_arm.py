@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import math
+import os
 import random
 import signal
 import struct
@@ -881,6 +883,34 @@ class SimArm:
         with self._lock:
             return tuple(d.state for d in self.drives)
 
+    def report(self) -> dict[str, Any]:
+        """The arm as seen from outside (``saroa sim-arm --report-json``), JSON-ready: SYNC
+        reception, and per node the CiA 402 and NMT states, the EMCY codes sent (in order),
+        the host-heartbeat consumer's verdict, the measured position and the servo
+        reference's velocity (the joint follows it through the lag; ``lag_rad`` is what is
+        left to follow). At rest: both ~0."""
+        with self._lock:
+            now = self.clock.monotonic()
+            last = self._last_sync_s
+            return {
+                "sync_count": self.sync_count,
+                "sync_lost": self._sync_lost,
+                "last_sync_age_s": None if last is None else now - last,
+                "nodes": [
+                    {
+                        "node_id": d.node_id,
+                        "state": d.state.value,
+                        "nmt_state": d.nmt_state.name,
+                        "emcy_codes": [f"0x{e.error_code:04X}" for e in d.emcy_sent],
+                        "host_heartbeat_lost": d.host_heartbeat_lost,
+                        "position_rad": d.q_measured_rad,
+                        "velocity_rad_s": d.ref_v_rad_s,
+                        "lag_rad": d.ref_rad - d.q_true_rad,
+                    }
+                    for d in self.drives
+                ],
+            }
+
     # -- fault injection ------------------------------------------------------------------------
 
     def drop_feedback(
@@ -972,9 +1002,10 @@ def _ints(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the simulated arm on a CAN interface until ``--duration-s`` or SIGINT/SIGTERM.
+    """Run the simulated arm on a CAN interface until ``--duration-s`` or SIGINT/SIGTERM;
+    ``--report-json PATH`` then writes ``SimArm.report()`` there.
 
-    Exit codes: 0 normal end, 2 bad arguments or bus unavailable.
+    Exit codes: 0 normal end, 1 report not written, 2 bad arguments or bus unavailable.
     """
     parser = argparse.ArgumentParser(prog="saroa sim-arm", description=main.__doc__)
     parser.add_argument("--interface", default="socketcan", help="python-can interface")
@@ -986,6 +1017,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--heartbeat-ms", type=int, default=100, help="default 0x1017")
     parser.add_argument("--robot", default=None, help="robot description TOML (limits)")
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--report-json", default=None, help="write the final states here")
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
@@ -1044,6 +1076,14 @@ def main(argv: list[str] | None = None) -> int:
                 [s.value for s in arm.states],
                 np.round(arm.true_q_rad, 4).tolist(),
             )
+            if args.report_json is not None:
+                try:
+                    with open(args.report_json + ".tmp", "w") as f:
+                        json.dump(arm.report(), f)
+                    os.replace(args.report_json + ".tmp", args.report_json)  # whole or absent
+                except OSError as exc:
+                    print(f"sim-arm: cannot write the report: {exc}", file=sys.stderr)
+                    return 1
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)

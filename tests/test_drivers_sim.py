@@ -6,10 +6,12 @@ python-can's virtual bus, so every observable is deterministic.
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -582,3 +584,46 @@ def test_initial_positions_and_limits_are_parameters() -> None:
 def test_default_limits_are_the_robot_descriptions(robot: RobotDescription) -> None:
     np.testing.assert_allclose(DEFAULT_QD_MAX_RAD_S, robot.qd_max_rad_s)
     np.testing.assert_allclose(DEFAULT_QDD_MAX_RAD_S2, robot.qdd_max_rad_s2)
+
+
+def test_report_after_a_dead_host(master: Master) -> None:
+    """What ``--report-json`` writes: the states, EMCYs and rest a dead host leaves behind."""
+    assert master.sim.report()["last_sync_age_s"] is None
+    _configure_consumer(master, 100)
+    master.host_heartbeat = True
+    _move_then(master, 120)
+    running = master.sim.report()
+    assert running["sync_lost"] is False and running["last_sync_age_s"] == pytest.approx(DT)
+    assert {n["state"] for n in running["nodes"]} == {"OPERATION ENABLED"}
+    assert max(abs(n["velocity_rad_s"]) for n in running["nodes"]) > 0.01  # still moving
+    master.host_heartbeat = False
+    n_sync, last_sync_s = running["sync_count"], master.clock.monotonic() - DT
+    _assert_ends_at_rest_in_quick_stop(master, sync=False)
+    r = master.sim.report()
+    assert r["sync_count"] == n_sync and r["sync_lost"] is True
+    assert r["last_sync_age_s"] == pytest.approx(master.clock.monotonic() - last_sync_s)
+    assert [n["node_id"] for n in r["nodes"]] == list(NODES)
+    for n, q in zip(r["nodes"], master.sim.true_q_rad, strict=True):
+        assert n["state"] == "QUICK STOP ACTIVE" and n["nmt_state"] == "OPERATIONAL"
+        assert n["emcy_codes"] == ["0x8100", "0x8130"]  # SYNC loss first, then the heartbeat
+        assert n["host_heartbeat_lost"] is True
+        assert n["velocity_rad_s"] == 0.0 and abs(n["lag_rad"]) < 1e-9
+        assert n["position_rad"] == pytest.approx(q, abs=2 * abs(1 / SCALE.counts_per_rad))
+    json.dumps(r, allow_nan=False)
+
+
+def test_main_writes_the_report_at_the_end(tmp_path: Path) -> None:
+    ch = f"test-sim-report-{uuid.uuid4().hex}"
+    q0 = [0.0, 0.5, -0.5, 0.0, 0.2]
+    path = tmp_path / "report.json"
+    args = ["--interface", "virtual", "--channel", ch, "--duration-s", "0.05"]
+    args += ["--initial-rad", ",".join(map(str, q0)), "--log-level", "WARNING"]
+    assert main([*args, "--report-json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    assert r["sync_count"] == 0 and r["last_sync_age_s"] is None
+    assert [n["state"] for n in r["nodes"]] == ["SWITCH ON DISABLED"] * 5
+    assert [n["nmt_state"] for n in r["nodes"]] == ["PRE_OPERATIONAL"] * 5
+    assert [n["emcy_codes"] for n in r["nodes"]] == [[]] * 5
+    np.testing.assert_allclose([n["position_rad"] for n in r["nodes"]], q0, atol=1e-5)
+    assert list(tmp_path.iterdir()) == [path]  # the temporary file was renamed
+    assert main([*args, "--report-json", str(tmp_path / "no-such-dir" / "r.json")]) == 1
