@@ -15,7 +15,6 @@ access costs the same). Wall-clock figures belong here, never in the tests.
 
 from __future__ import annotations
 
-import gc
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -93,9 +92,12 @@ def measure_cycles(
     *,
     with_monitor: bool = True,
     repeat: int = 1,
+    hold: bool = False,
 ) -> dict[str, float]:
     """Time one cycle's checks for each row of ``q_rad`` (N, 5) as the setpoint (and, one
-    period later, the measurement). Returns ``n``, ``p50_us``, ``p99_us``, ``max_us``."""
+    period later, the measurement; with ``hold`` the row is also the previous setpoint and
+    the measurement: unrelated rows would trip the step-velocity check every cycle).
+    Returns ``n``, ``p50_us``, ``p99_us``, ``max_us``."""
     dt = limits.control_period_s
     drive = _Drive()
     monitor = SafetyMonitor(limits, t_s=0.0)
@@ -106,6 +108,8 @@ def measure_cycles(
     for _ in range(repeat):
         for q in q_rad:
             t += dt
+            if hold:
+                prev = q
             meas = _Measured(prev)
             t0 = time.perf_counter_ns()
             s_ev = check_setpoint(q, prev, dt, kin, scene, limits, t)
@@ -151,8 +155,9 @@ def main() -> None:
 
     limits = SafetyLimits()
     organs = {"bladder": "bladder", "cholecystectomy": "liver"}
-    print("per cycle: check_setpoint + check_measured + monitor.step + gate_setpoint")
-    print(f"{'case':44s} {'n':>6s} {'p50 us':>8s} {'p99 us':>8s} {'max us':>8s}")
+    print("per cycle, us: checks = check_setpoint + check_measured; cycle = checks +")
+    print("monitor.step + gate_setpoint (gc on)")
+    print(f"{'case':40s} {'n':>6s} {'checks p50':>10s} {'p99':>7s} {'cycle p50':>10s} {'p99':>7s}")
     for name, organ in organs.items():
         scene = load_builtin_scene(name)
         kin = SaroaKinematics(load_robot(), scene.setup)
@@ -169,22 +174,16 @@ def main() -> None:
         except Exception as exc:  # a bench: use the untimed path if timing is unavailable
             print(f"  (timing unavailable: {exc}; using the planner's samples)")
         near = near_organ_configurations(kin, scene, organ, 400)
-        for label, qs, rep in (
-            (f"{name}: timed trajectory", q_traj, 2),
-            (f"{name}: 2.5-6 mm from the {organ}", near, 5),
+        for label, qs, rep, hold in (
+            (f"{name}: timed trajectory", q_traj, 2, False),
+            (f"{name}: 2.5-6 mm from the {organ}", near, 5, True),
         ):
-            for gc_on in (True, False):
-                if not gc_on:
-                    gc.disable()
-                try:
-                    r = measure_cycles(qs, kin, scene, limits, repeat=rep)
-                finally:
-                    gc.enable()
-                tag = "" if gc_on else " (gc off)"
-                print(
-                    f"{label + tag:44s} {int(r['n']):6d} {r['p50_us']:8.1f} "
-                    f"{r['p99_us']:8.1f} {r['max_us']:8.1f}"
-                )
+            c = measure_cycles(qs, kin, scene, limits, repeat=rep, with_monitor=False, hold=hold)
+            f = measure_cycles(qs, kin, scene, limits, repeat=rep, with_monitor=True, hold=hold)
+            print(
+                f"{label:40s} {int(c['n']):6d} {c['p50_us']:10.1f} {c['p99_us']:7.1f} "
+                f"{f['p50_us']:10.1f} {f['p99_us']:7.1f}"
+            )
 
 
 if __name__ == "__main__":

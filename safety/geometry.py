@@ -204,10 +204,12 @@ def _root(z0: float, z1: float, z2: float, r0: float, r1: float, g: float) -> fl
             return w
         df = -2.0 * (q0 / d0 + q1 / d1 + q2 / w)
         nxt = w - f / df
-        if abs(nxt - w) <= 2e-16 * w or hi - lo <= 2e-16 * lo:
-            return min(max(nxt, lo), hi)  # converged (to rounding)
+        if abs(nxt - w) <= 1e-15 * w or hi - lo <= 1e-15 * lo:
+            return min(max(nxt, lo), hi)  # converged (to a few ulps)
         if not lo < nxt < hi:
             nxt = 0.5 * (lo + hi)
+            if nxt in (lo, hi):
+                return nxt  # the bracket cannot shrink further
         w = nxt
     return w
 
