@@ -256,6 +256,7 @@ class Execution:
         self.phase = Phase.RUNNING
         self.k = 0
         self._t0: float | None = None
+        self._prev_cycle_s: float | None = None
         self._ramp: FloatArray | None = None
         self._ramp_i = 0
         self._settle_i = 0
@@ -303,7 +304,11 @@ class Execution:
             self._t0 = now_s
         i = self.log.n
         t_plan = self._t0 + i * self.period_s
-        late = now_s - t_plan
+        # lateness against the previous cycle's start plus one period (the SYNC source runs
+        # on absolute deadlines but does not repeat cycles it missed)
+        prev = self._prev_cycle_s
+        late = 0.0 if prev is None else now_s - (prev + self.period_s)
+        self._prev_cycle_s = now_s
         measured = self.driver.read_state()
         drive = self.driver.drive_status()
         self.guard.streaming = self.phase in (Phase.RUNNING, Phase.STOP_RAMP)

@@ -1,0 +1,124 @@
+"""Planning and timing in a separate process, so that they never starve the control loop.
+
+The SYNC cycle, the CAN receive thread and (on the embedded default) the simulated drives
+share the service's interpreter. Building a roadmap or running qhull/TOPPRA holds the GIL
+for tens of milliseconds at a time, long enough for the drives to see SYNC or heartbeat loss
+(measured: a 0.25 s cold plan in a worker thread tripped the 50 ms feedback watchdog). So
+plans are computed in one worker process (``spawn``: no threads are forked), which keeps the
+roadmaps cached per scene, planner and seed.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planning.metrics import path_metrics
+from planning.planner import PlanResult
+from planning.robot import RobotDescription
+from planning.timing import Trajectory, time_parameterize
+
+FloatArray = NDArray[np.float64]
+
+_CONTEXTS: dict[str, Any] = {}
+
+
+@dataclass(frozen=True)
+class PlanJob:
+    """Everything the worker needs (picklable)."""
+
+    scene: str
+    scene_path: str | None
+    robot: RobotDescription
+    planner: str
+    seed: int
+    q_start_rad: FloatArray  # (3,)
+    q_goal_rad: FloatArray  # (3,)
+    control_period_s: float
+    velocity_scaling: float
+    acceleration_scaling: float
+    tip_speed_max_mm_s: float
+
+
+@dataclass(frozen=True)
+class PlanOutcome:
+    """The worker's answer: the plan, its timing, metrics and (first time) the roadmap."""
+
+    result: PlanResult
+    trajectory: Trajectory | None
+    metrics: dict[str, Any] | None
+    planning_time_s: float
+    roadmap_nodes: FloatArray
+    roadmap_edges: NDArray[np.int_]
+
+
+def _context(job: PlanJob) -> Any:
+    from service.planning_job import PlanningContext
+
+    key = job.scene
+    if key not in _CONTEXTS:
+        _CONTEXTS[key] = PlanningContext.open(job.scene_path or job.scene, job.robot)
+    return _CONTEXTS[key]
+
+
+def run_job(job: PlanJob) -> PlanOutcome:
+    """Plan (joint or position space) between two configurations, then time the path."""
+    ctx = _context(job)
+    t0 = time.perf_counter()
+    planner = ctx.planner(job.planner, job.seed)
+    if job.planner == "joint":
+        res = planner.plan_joints(job.q_start_rad, job.q_goal_rad)
+    else:
+        tips = ctx.kin.tip_mm(np.stack([job.q_start_rad, job.q_goal_rad]))
+        res = planner.plan(tips[0], tips[1])
+    plan_time = time.perf_counter() - t0
+    traj = None
+    metrics = None
+    if res.ok:
+        traj = time_parameterize(
+            res.q_rad,
+            ctx.robot,
+            ctx.kin,
+            control_period_s=job.control_period_s,
+            velocity_scaling=job.velocity_scaling,
+            acceleration_scaling=job.acceleration_scaling,
+            tip_speed_max_mm_s=job.tip_speed_max_mm_s,
+        )
+        metrics = path_metrics(ctx.scene, res.q_rad, res.tip_mm).as_dict()
+    rm = planner.roadmap
+    return PlanOutcome(res, traj, metrics, plan_time, rm.nodes, rm.edges)
+
+
+def _warm() -> bool:
+    from planning.timing import preload
+
+    preload()
+    return True
+
+
+class PlanWorker:
+    """One planning process; :meth:`submit` returns a future of :class:`PlanOutcome`."""
+
+    def __init__(self) -> None:
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn")
+        )
+        self._warm = self._pool.submit(_warm)
+
+    def submit(self, job: PlanJob) -> concurrent.futures.Future[PlanOutcome]:
+        """Queue a job."""
+        return self._pool.submit(run_job, job)
+
+    def wait_ready(self, timeout_s: float = 60.0) -> bool:
+        """Block until the worker has imported everything (first use is slow)."""
+        return bool(self._warm.result(timeout=timeout_s))
+
+    def close(self) -> None:
+        """Stop the process; idempotent."""
+        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,834 @@
+"""``saroa serve``: the long-running plan-and-execute service over zenoh.
+
+One process holds a zenoh session (listen endpoint, multicast scouting off), the arm driver
+(by default the virtual bus with the simulated arm in-process), the planners with roadmaps
+cached per scene, the safety monitor, the streaming loop, rerun recordings and the journal.
+
+Threads: zenoh's callbacks only parse and hand work to a bounded queue (or answer the
+instant commands: ``state``, ``cancel``, ``estop``); one worker thread plans and starts
+executions; the SYNC cycle streams; a supervisor thread publishes state and progress and
+closes finished operations. Every request gets a reply or a structured error; none can stop
+the service.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+from pydantic import BaseModel
+
+from drivers.base import MeasuredState
+from planning.kinematics import SaroaKinematics
+from planning.planner import PlanStatus
+from planning.robot import RobotDescription, load_robot
+from planning.scene import BUILTIN_SCENES
+from planning.timing import Trajectory
+from safety.checks import safety_model
+from safety.events import SafetyEvent
+from service import api
+from service.arm_rig import ArmRig, open_rig
+from service.journal import Journal
+from service.plan_worker import PlanJob, PlanWorker
+from service.planning_job import BadInput, PlanningContext
+from service.recording import OperationRecorder
+from service.run_job import gc_frozen, wait_for_feedback
+from service.safety_shell import SafetyShell
+from service.settings import ServiceSettings
+from service.streamer import Execution, ExecutionResult, Outcome
+from service.zenoh_edge import open_session
+
+FloatArray = NDArray[np.float64]
+LOG = logging.getLogger("saroa.service")
+
+# A valid resting configuration for the simulated arm when the service starts (the bladder
+# scene's default start, reachable within all limits); a real arm reports its own.
+HOME_TIP_MM = (810.0, 0.0, -360.0)
+
+
+class OperatingState(enum.Enum):
+    """CRTK-style operating state."""
+
+    DISABLED = "DISABLED"
+    ENABLED = "ENABLED"
+    BUSY = "BUSY"
+    PAUSED = "PAUSED"
+    FAULT = "FAULT"
+
+
+@dataclass
+class StoredPlan:
+    """A plan kept for a later ``execute`` by id."""
+
+    plan_id: str
+    request: api.PlanRequest
+    ctx: PlanningContext
+    trajectory: Trajectory
+    response: api.PlanResponse
+    result: Any
+    roadmap_nodes: FloatArray
+    roadmap_edges: NDArray[np.int_]
+
+
+@dataclass
+class Operation:
+    """A running or finished execution."""
+
+    operation_id: str
+    plan: StoredPlan
+    execution: Execution
+    shell: SafetyShell
+    recorder: OperationRecorder | None
+    started_s: float
+    last_progress_s: float = 0.0
+    result: ExecutionResult | None = None
+
+
+@dataclass
+class _Work:
+    kind: str
+    query: zenoh.Query
+    payload: bytes
+    received_s: float = field(default_factory=time.monotonic)
+
+
+class SaroaService:
+    """The service; :meth:`start`, then :meth:`stop` (or use as a context manager)."""
+
+    def __init__(self, settings: ServiceSettings, *, robot: RobotDescription | None = None):
+        self.settings = settings
+        self.robot = robot or load_robot(settings.robot_file)
+        self.prefix = settings.key_prefix.rstrip("/")
+        self._contexts: dict[str, PlanningContext] = {}
+        self._plans: OrderedDict[str, StoredPlan] = OrderedDict()
+        self._queue: queue.Queue[_Work | None] = queue.Queue(maxsize=16)
+        self._lock = threading.RLock()
+        self._state = OperatingState.DISABLED
+        self._state_reason = "drives disabled; send enable, then reset"
+        self._operation: Operation | None = None
+        self._shell: SafetyShell | None = None
+        self._last_event: SafetyEvent | None = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.rig: ArmRig | None = None
+        self.session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.journal: Journal | None = None
+        self.worker: PlanWorker | None = None
+        self.errors: list[str] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Open the journal, the arm and zenoh; start the worker and supervisor."""
+        s = self.settings
+        self.worker = PlanWorker()
+        self.journal = Journal(s.journal_path)
+        scan = self.journal.scan
+        self._journal(
+            "startup",
+            listen=s.listen,
+            key_prefix=self.prefix,
+            previous_records=len(scan.records),
+            previous_torn_tail=scan.torn_tail,
+        )
+        home = self._home_q()
+        self.rig = open_rig(
+            self.robot,
+            rate_hz=s.rate_hz,
+            interface=s.bus.interface,
+            channel=s.bus.channel if s.bus.interface != "virtual" else None,
+            simulated_arm=s.bus.simulated_arm and s.bus.interface == "virtual",
+            q0_rad=home,
+            node_ids=s.bus.node_ids,
+            bitrate_bps=s.bus.bitrate,
+            max_bus_load=s.bus.max_bus_load,
+            sniff=False,
+        )
+        self.rig.driver.start()
+        ctx = self._context("bladder")
+        self._shell = self._make_shell(ctx)
+        self.session = open_session(
+            mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
+        )
+        for name in ("plan", "execute", "cancel", "estop", "enable", "disable", "reset", "state"):
+            self._decls.append(
+                self.session.declare_queryable(f"{self.prefix}/{name}", self._on_query(name))
+            )
+        for name in ("measured_js", "setpoint_js", "operating_state", "safety"):
+            self._pubs[name] = self.session.declare_publisher(f"{self.prefix}/{name}")
+        self._decls.append(self.session.liveliness().declare_token(f"{self.prefix}/alive"))
+        for target, name in ((self._worker, "saroa-worker"), (self._supervisor, "saroa-super")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        self._set_state(
+            OperatingState.DISABLED,
+            "service started: drives disabled; send "
+            "enable, then reset (the safety monitor comes up latched)",
+        )
+        LOG.info("saroa serving on %s under %s", s.listen, self.prefix)
+
+    def stop(self, reason: str = "shutdown") -> None:
+        """Controlled stop of any motion, then close everything; idempotent."""
+        if self._stop.is_set():
+            return
+        op = self._operation
+        if op is not None and op.result is None:
+            op.execution.cancel(f"service stopping: {reason}")
+            op.execution.wait(15.0)
+            self._finish_operation(op)
+        self._stop.set()
+        with contextlib.suppress(queue.Full):
+            self._queue.put_nowait(None)
+        for t in self._threads:
+            t.join(timeout=5.0)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception as exc:  # zenoh teardown must not hide the rest
+                self.errors.append(f"undeclare: {exc!r}")
+        for p in self._pubs.values():
+            try:
+                p.undeclare()  # type: ignore[no-untyped-call]
+            except Exception as exc:
+                self.errors.append(f"undeclare publisher: {exc!r}")
+        if self.rig is not None:
+            try:
+                self.rig.driver.disable()
+            except Exception as exc:
+                self.errors.append(f"disable: {exc!r}")
+            self.rig.close()
+        if self.session is not None:
+            self.session.close()  # type: ignore[no-untyped-call]
+        if self.worker is not None:
+            self.worker.close()
+        if self.journal is not None:
+            self._journal("shutdown", reason=reason)
+            self.journal.close()
+
+    def __enter__(self) -> SaroaService:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ helpers
+    def _home_q(self) -> FloatArray:
+        ctx = self._context("bladder")
+        return np.asarray(ctx.kin.ik_one(np.asarray(HOME_TIP_MM)))
+
+    def _context(self, scene: str) -> PlanningContext:
+        with self._lock:
+            ctx = self._contexts.get(scene)
+            if ctx is None:
+                if scene in BUILTIN_SCENES:
+                    ctx = PlanningContext.open(scene, self.robot)
+                elif scene in self.settings.scene_files:
+                    ctx = PlanningContext.open(str(self.settings.scene_files[scene]), self.robot)
+                else:
+                    known = sorted({*BUILTIN_SCENES, *self.settings.scene_files})
+                    raise BadInput(f"unknown scene {scene!r}; known: {', '.join(known)}")
+                self._contexts[scene] = ctx
+            return ctx
+
+    def _make_shell(self, ctx: PlanningContext) -> SafetyShell:
+        return SafetyShell.for_context(
+            ctx,
+            self.settings.control_period_s,
+            self.settings.tip_speed_max_mm_s,
+            t_s=time.monotonic(),
+            on_event=self._on_safety_event,
+        )
+
+    def _journal(self, record_type: str, **payload: Any) -> None:
+        if self.journal is None:
+            return
+        try:
+            self.journal.append(record_type, payload)
+        except Exception as exc:  # the journal must never take motion down; report it
+            self.errors.append(f"journal: {exc!r}")
+            LOG.error("journal append failed: %r", exc)
+
+    def _set_state(self, state: OperatingState, reason: str) -> None:
+        with self._lock:
+            changed = state != self._state or reason != self._state_reason
+            old = self._state
+            self._state, self._state_reason = state, reason
+        if changed:
+            self._journal("state_transition", old=old.value, new=state.value, reason=reason)
+            self._publish(
+                "operating_state", {"state": state.value, "reason": reason, "t_s": time.monotonic()}
+            )
+
+    def _publish(self, name: str, obj: dict[str, Any] | BaseModel) -> None:
+        pub = self._pubs.get(name)
+        if pub is None:
+            return
+        try:
+            data = obj.model_dump_json() if isinstance(obj, BaseModel) else json.dumps(obj)
+            pub.put(data.encode())
+        except Exception as exc:
+            self.errors.append(f"publish {name}: {exc!r}")
+
+    def _put(self, key: str, obj: BaseModel) -> None:
+        if self.session is None:
+            return
+        try:
+            self.session.put(key, obj.model_dump_json().encode())
+        except Exception as exc:
+            self.errors.append(f"put {key}: {exc!r}")
+
+    def _on_safety_event(self, event: SafetyEvent) -> None:
+        """Called from the SYNC cycle: keep it short."""
+        self._last_event = event
+
+    # ------------------------------------------------------------------ zenoh edge
+    def _on_query(self, kind: str) -> Any:
+        def handler(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                if kind in ("state", "cancel", "estop"):
+                    self._reply(query, self._handle_instant(kind, payload))
+                    return
+                try:
+                    self._queue.put_nowait(_Work(kind, query, payload))
+                except queue.Full:
+                    self._reply_err(
+                        query,
+                        api.ErrorReply(
+                            error="busy", message="request queue full (16 pending); retry later"
+                        ),
+                    )
+            except Exception as exc:  # never let an exception escape into zenoh
+                self._reply_err(query, api.ErrorReply(error="internal", message=repr(exc)))
+
+        return handler
+
+    def _reply(self, query: zenoh.Query, obj: BaseModel) -> None:
+        try:
+            query.reply(query.key_expr, obj.model_dump_json().encode())
+        except Exception as exc:
+            self.errors.append(f"reply: {exc!r}")
+
+    def _reply_err(self, query: zenoh.Query, err: api.ErrorReply) -> None:
+        try:
+            query.reply_err(err.model_dump_json().encode())
+        except Exception as exc:
+            self.errors.append(f"reply_err: {exc!r}")
+
+    def _worker(self) -> None:
+        while not self._stop.is_set():
+            work = self._queue.get()
+            if work is None:
+                return
+            try:
+                reply = self._handle(work.kind, work.payload)
+                if isinstance(reply, api.ErrorReply):
+                    self._reply_err(work.query, reply)
+                else:
+                    self._reply(work.query, reply)
+            except Exception as exc:  # a bug answers the request; the service lives on
+                LOG.exception("request %s failed", work.kind)
+                self._reply_err(work.query, api.ErrorReply(error="internal", message=repr(exc)))
+            finally:
+                del work
+
+    def _handle(self, kind: str, payload: bytes) -> BaseModel:
+        try:
+            if kind == "plan":
+                req = api.parse_payload(payload, api.PlanRequest)
+                self._journal("request", kind=kind, request=req.model_dump())
+                _, response = self.plan(req)
+                return response
+            if kind == "execute":
+                ereq = api.parse_payload(payload, api.ExecuteRequest)
+                self._journal("request", kind=kind, request=ereq.model_dump())
+                return self.execute(ereq)
+            creq = api.parse_payload(payload, api.CommandRequest)
+            self._journal("request", kind=kind, request=creq.model_dump())
+            return self._command(kind)
+        except api.PayloadError as exc:
+            self._journal("request", kind=kind, rejected=exc.reply.message)
+            return exc.reply
+        except BadInput as exc:
+            err = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
+            return api.ErrorReply(error=err, message=str(exc))
+
+    # ------------------------------------------------------------------ commands
+    def _handle_instant(self, kind: str, payload: bytes) -> BaseModel:
+        try:
+            api.parse_payload(payload, api.CommandRequest)
+        except api.PayloadError as exc:
+            return exc.reply
+        if kind == "state":
+            return self.snapshot()
+        self._journal("request", kind=kind)
+        return self._command(kind)
+
+    def _command(self, kind: str) -> api.CommandResponse:
+        assert self.rig is not None and self._shell is not None
+        drv = self.rig.driver
+        op = self._operation
+        running = op is not None and op.result is None
+        if kind == "cancel":
+            if not running:
+                return self._cmd(False, "no operation is running")
+            assert op is not None
+            op.execution.cancel("cancelled by request")
+            return self._cmd(True, f"controlled stop of {op.operation_id} requested")
+        if kind == "estop":
+            if running:
+                assert op is not None
+                op.execution.estop("emergency stop requested")
+            drv.quick_stop()  # the monitor latches on the next check (drives not enabled)
+            self._set_state(
+                OperatingState.FAULT, "emergency stop: quick stop commanded; send reset to recover"
+            )
+            return self._cmd(True, "quick stop commanded")
+        if running:
+            return self._cmd(False, f"busy with operation {op.operation_id if op else ''}")
+        if kind == "enable":
+            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
+            if not res.ok:
+                return self._cmd(False, res.reason)
+            wait_for_feedback(self.rig)
+            if self._shell.monitor.latched:
+                cause = self._shell.monitor.cause
+                self._set_state(
+                    OperatingState.FAULT,
+                    "enabled, holding; safety latched: "
+                    f"{cause.reason if cause else 'unknown'}; send reset",
+                )
+            else:
+                self._set_state(OperatingState.ENABLED, "enabled, holding position")
+            return self._cmd(True, res.reason)
+        if kind == "disable":
+            res = drv.disable()
+            self._set_state(OperatingState.DISABLED, "drives disabled")
+            return self._cmd(res.ok, res.reason)
+        if kind == "reset":
+            return self._reset()
+        return self._cmd(False, f"unknown command {kind}")
+
+    def _reset(self) -> api.CommandResponse:
+        assert self.rig is not None and self._shell is not None
+        drv = self.rig.driver
+        from drivers.canopen_driver import Lifecycle
+
+        if drv.lifecycle is not Lifecycle.ACTIVE:
+            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
+            if not res.ok:
+                return self._cmd(False, f"cannot re-enable the drives: {res.reason}")
+        wait_for_feedback(self.rig)
+        now = time.monotonic()
+        rr = self._shell.reset(drv.read_state(), drv.drive_status(), now)
+        if not rr.ok:
+            return self._cmd(False, rr.reason)
+        self._set_state(OperatingState.ENABLED, "reset: enabled, holding position")
+        return self._cmd(True, rr.reason)
+
+    def _cmd(self, ok: bool, reason: str) -> api.CommandResponse:
+        return api.CommandResponse(ok=ok, reason=reason, operating_state=self._state.value)
+
+    def snapshot(self) -> api.StateSnapshot:
+        """The ``state`` reply."""
+        assert self.rig is not None and self._shell is not None
+        m = self.rig.driver.read_state()
+        op = self._operation
+        sp = None
+        if op is not None and op.execution._last_sent is not None:
+            sp = [float(v) for v in op.execution._last_sent]
+        ev = self._last_event
+        return api.StateSnapshot(
+            operating_state=self._state.value,
+            reason=self._state_reason,
+            t_s=time.monotonic(),
+            measured_joints_rad=[float(v) if np.isfinite(v) else None for v in m.q_rad],
+            setpoint_joints_rad=sp,
+            operation_id=op.operation_id if op is not None and op.result is None else None,
+            fault_latched=self._shell.monitor.latched,
+            last_safety_event=_event_msg(ev) if ev is not None else None,
+        )
+
+    # ------------------------------------------------------------------ plan / execute
+    def _resolve_q3(
+        self, ctx: PlanningContext, target: api.Target | None, label: str
+    ) -> FloatArray:
+        if target is None:
+            assert self.rig is not None
+            m = self.rig.driver.read_state()
+            if not m.ok:
+                raise BadInput(f"{label}: no valid measured state ({m.reason})")
+            return np.asarray(m.q_rad[:3], dtype=np.float64)
+        if isinstance(target, api.TipTarget):
+            try:
+                return np.asarray(ctx.kin.ik_one(np.asarray(target.tip_mm))[:3])
+            except ValueError as exc:
+                raise BadInput(f"{label}: {exc}") from exc
+        q = np.asarray(target.joints_rad, dtype=np.float64)
+        f, g = ctx.kin.wrist_angles_rad(q[None, :3])
+        if abs(f[0] - q[3]) > 0.01 or abs(g[0] - q[4]) > 0.01:
+            raise BadInput(
+                f"{label}: joints_rad breaks the pivot constraint: q4, q5 should be "
+                f"{f[0]:.4f}, {g[0]:.4f} rad, got {q[3]:.4f}, {q[4]:.4f}"
+            )
+        return q[:3]
+
+    def plan(self, req: api.PlanRequest) -> tuple[StoredPlan | None, api.PlanResponse]:
+        """Plan and time a request in the planning process; store it for ``execute``."""
+        ctx = self._context(req.scene)
+        q_start = self._resolve_q3(ctx, req.start, "start")
+        q_goal = self._resolve_q3(ctx, req.goal, "goal")
+        path = self.settings.scene_files.get(req.scene)
+        job = PlanJob(
+            scene=req.scene,
+            scene_path=str(path) if path else None,
+            robot=self.robot,
+            planner=req.planner,
+            seed=req.seed,
+            q_start_rad=q_start,
+            q_goal_rad=q_goal,
+            control_period_s=self.settings.control_period_s,
+            velocity_scaling=req.velocity_scaling,
+            acceleration_scaling=req.acceleration_scaling,
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        assert self.worker is not None
+        out = self.worker.submit(job).result(timeout=120.0)
+        res, traj = out.result, out.trajectory
+        base = dict(planner=req.planner, scene=req.scene, planning_time_s=out.planning_time_s)
+        if not res.ok:
+            return None, api.PlanResponse(status=res.status.value, reason=res.reason, **base)
+        if traj is None or not traj.ok:
+            why = traj.reason if traj is not None else "no trajectory"
+            return None, api.PlanResponse(status="timing_failed", reason=why, **base)
+        plan_id = uuid.uuid4().hex[:12]
+        step = max(len(res.q_rad) // 50, 1)
+        samples = [
+            api.PathSample(
+                joints_rad=tuple(float(v) for v in q),
+                tip_mm=tuple(float(v) for v in x),
+            )
+            for q, x in zip(res.q_rad[::step], res.tip_mm[::step], strict=True)
+        ]
+        response = api.PlanResponse(
+            status=PlanStatus.SUCCESS.value,
+            reason=res.reason,
+            plan_id=plan_id,
+            duration_s=traj.duration_s,
+            n_setpoints=len(traj.t_s),
+            metrics=out.metrics,
+            path=samples,
+            **base,
+        )
+        stored = StoredPlan(
+            plan_id, req, ctx, traj, response, res, out.roadmap_nodes, out.roadmap_edges
+        )
+        with self._lock:
+            self._plans[plan_id] = stored
+            while len(self._plans) > 32:
+                self._plans.popitem(last=False)
+        return stored, response
+
+    def execute(self, req: api.ExecuteRequest) -> BaseModel:
+        """Start an execution; answers at once (accepted with an id, or rejected)."""
+        assert self.rig is not None
+        if req.plan is not None:
+            stored, response = self.plan(req.plan)
+            if stored is None:
+                return api.ExecuteResponse(accepted=False, reason=response.reason, plan=response)
+            if req.plan.plan_only:
+                return api.ExecuteResponse(
+                    accepted=False, reason="plan_only: planned, not executed", plan=response
+                )
+        else:
+            with self._lock:
+                found = self._plans.get(req.plan_id or "")
+            if found is None:
+                return api.ErrorReply(error="not_found", message=f"no plan {req.plan_id!r}")
+            stored = found
+        op = self._operation
+        if op is not None and op.result is None:
+            if not req.preempt:
+                return api.ErrorReply(
+                    error="busy",
+                    message=f"operation {op.operation_id} is "
+                    "running; send cancel, or execute with preempt",
+                )
+            op.execution.cancel("preempted by a new request")
+            op.execution.wait(15.0)
+            self._finish_operation(op)
+        if self._state is OperatingState.DISABLED:
+            return api.ErrorReply(error="faulted", message="drives disabled: send enable")
+        assert self._shell is not None
+        if self._shell.monitor.latched:
+            cause = self._shell.monitor.cause
+            return api.ErrorReply(
+                error="faulted",
+                message=f"safety latched: {cause.reason if cause else ''}; send reset",
+            )
+        return self._start_operation(stored)
+
+    def _start_operation(self, stored: StoredPlan) -> BaseModel:
+        assert self.rig is not None
+        drv = self.rig.driver
+        ctx = stored.ctx
+        if self._shell is None or self._shell.scene is not ctx.scene:
+            # the monitor follows the scene of the motion; carry the clean state over
+            shell = self._make_shell(ctx)
+            rr = shell.reset(drv.read_state(), drv.drive_status(), time.monotonic())
+            if not rr.ok:
+                return api.ErrorReply(error="faulted", message=rr.reason)
+            self._shell = shell
+        shell = self._shell
+        m = drv.read_state()
+        pre = shell.preflight(stored.trajectory, m.q_rad, time.monotonic())
+        if not pre.ok:
+            self._journal(
+                "operation_result", plan_id=stored.plan_id, result="rejected", reason=pre.reason
+            )
+            return api.ExecuteResponse(
+                accepted=False, reason=f"preflight: {pre.reason}", plan=stored.response
+            )
+        op_id = uuid.uuid4().hex[:12]
+        recorder = self._recorder(op_id, stored)
+        traj = stored.trajectory
+        execution = Execution(
+            drv,
+            shell,
+            traj.q_rad,
+            traj.control_period_s,
+            shell.stop_ramp_for(traj),
+            on_cycle=self._cycle_logger(recorder, ctx.kin, ctx.scene) if recorder else None,
+        )
+        op = Operation(op_id, stored, execution, shell, recorder, time.monotonic())
+        self._operation = op
+        self._set_state(OperatingState.BUSY, f"executing {op_id}")
+        self._journal(
+            "operation_start",
+            operation_id=op_id,
+            plan_id=stored.plan_id,
+            duration_s=traj.duration_s,
+        )
+        self._put(
+            f"{self.prefix}/operation/{op_id}",
+            api.OperationUpdate(
+                operation_id=op_id, phase="accepted", progress=0.0, t_s=time.monotonic()
+            ),
+        )
+        self._freeze: Any = gc_frozen()
+        self._freeze.__enter__()
+        execution.start()
+        return api.ExecuteResponse(
+            accepted=True,
+            operation_id=op_id,
+            reason=f"accepted: {traj.duration_s:.2f} s trajectory",
+            plan=stored.response,
+        )
+
+    def _recorder(self, op_id: str, stored: StoredPlan) -> OperationRecorder | None:
+        if not self.settings.record:
+            return None
+        rec = OperationRecorder(self.settings.recordings_dir, op_id)
+        try:
+            from planning import cspace
+
+            mesh = cspace.map_boundary(stored.ctx.scene, stored.ctx.kin, 3000)
+            rec.log_scene(stored.ctx.scene, mesh)
+            planner = stored.ctx.planner(stored.request.planner, stored.request.seed)
+            rm = planner.roadmap
+            rec.log_roadmap(
+                rm.nodes,
+                rm.edges,
+                space="joint" if stored.request.planner == "joint" else "position",
+            )
+            rec.log_plan(stored.result)
+            t = stored.trajectory
+            rec.log_trajectory(t.t_s, t.q_rad, t.qd_rad_s, t.qdd_rad_s2)
+        except Exception as exc:  # recording is best effort
+            self.errors.append(f"recording setup: {exc!r}")
+        return rec
+
+    def _cycle_logger(self, rec: OperationRecorder, kin: SaroaKinematics, scene: Any) -> Any:
+        t_start: list[float] = []
+        model = safety_model(kin, scene)
+
+        def on_cycle(i: int, now_s: float, sp: FloatArray | None, m: MeasuredState) -> None:
+            if not t_start:
+                t_start.append(now_s)
+            if i % 5:  # every 5th cycle: pivot error and clearance from the measured joints
+                return
+            q = [float(v) for v in m.q_rad]
+            if not all(np.isfinite(q)):
+                return
+            tip, wrist, d = model.arm.forward5(q)
+            pivot = model.arm.pivot_error_mm(wrist, d)
+            clear = min(model.clearance.exact(tip, pivot).values(), default=float("nan"))
+            rec.log_cycle(now_s - t_start[0], sp if sp is not None else q, q, pivot, clear)
+
+        return on_cycle
+
+    def _finish_operation(self, op: Operation) -> None:
+        if op.result is not None:
+            return
+        res = op.execution.result
+        if res is None:
+            return
+        op.result = res
+        freeze = getattr(self, "_freeze", None)
+        if freeze is not None:
+            freeze.__exit__(None, None, None)
+            self._freeze = None
+        trip = op.shell.first_trip_json()
+        summary = res.summary(op.plan.trajectory.q_rad)
+        self._journal(
+            "operation_result",
+            operation_id=op.operation_id,
+            result=res.outcome.value,
+            reason=res.reason,
+            safety_event=trip,
+            summary=summary,
+        )
+        if op.recorder is not None:
+            try:
+                if trip is not None:
+                    op.recorder.log_safety_event(
+                        time.monotonic() - op.started_s, str(trip["reason"]), "ERROR"
+                    )
+                op.recorder.log_operating_state(
+                    time.monotonic() - op.started_s, res.outcome.value, res.reason
+                )
+                op.recorder.close()
+            except Exception as exc:
+                self.errors.append(f"recording close: {exc!r}")
+        event_msg = None
+        if trip is not None and op.shell.trips:
+            event_msg = _event_msg(op.shell.trips[-1])
+            self._publish("safety", event_msg)
+            self._journal("safety_event", event=trip)
+        self._put(
+            f"{self.prefix}/operation/{op.operation_id}",
+            api.OperationUpdate(
+                operation_id=op.operation_id,
+                phase="final",
+                progress=op.execution.progress,
+                t_s=time.monotonic(),
+                result=res.outcome.value,
+                reason=res.reason,
+                safety_event=event_msg,
+                metrics={**summary, "recording": str(op.recorder.path) if op.recorder else None},
+            ),
+        )
+        if res.outcome is Outcome.STOPPED_BY_SAFETY:
+            self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
+        elif self._state is OperatingState.BUSY:
+            self._set_state(
+                OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
+            )
+
+    # ------------------------------------------------------------------ supervisor
+    def _supervisor(self) -> None:
+        period = self.settings.state_period_s
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._supervise_once()
+            except Exception as exc:
+                self.errors.append(f"supervisor: {exc!r}")
+                LOG.exception("supervisor")
+            next_t += period
+            self._stop.wait(max(next_t - time.monotonic(), 0.0))
+
+    def _supervise_once(self) -> None:
+        assert self.rig is not None and self._shell is not None
+        m = self.rig.driver.read_state()
+        now = time.monotonic()
+        self._publish(
+            "measured_js",
+            api.JointStateMsg(
+                t_s=now,
+                position_rad=[float(v) if np.isfinite(v) else None for v in m.q_rad],
+                velocity_rad_s=[float(v) for v in m.qd_rad_s] if m.qd_known else None,
+            ),
+        )
+        op = self._operation
+        if op is not None and op.result is None:
+            sp = op.execution._last_sent
+            if sp is not None:
+                self._publish(
+                    "setpoint_js", api.JointStateMsg(t_s=now, position_rad=[float(v) for v in sp])
+                )
+            if op.execution.result is not None:
+                self._finish_operation(op)
+            elif now - op.last_progress_s >= self.settings.progress_period_s:
+                op.last_progress_s = now
+                self._put(
+                    f"{self.prefix}/operation/{op.operation_id}",
+                    api.OperationUpdate(
+                        operation_id=op.operation_id,
+                        phase="progress",
+                        progress=op.execution.progress,
+                        t_s=now,
+                    ),
+                )
+        elif self._state in (OperatingState.ENABLED, OperatingState.FAULT):
+            # idle: the monitor still watches the arm (EMCY, heartbeat, drift while holding)
+            dec = self._shell.on_feedback(m, self.rig.driver.drive_status(), None, now, 0.0)
+            if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
+                self.rig.driver.quick_stop()
+                self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")
+
+
+def _event_msg(e: SafetyEvent) -> api.SafetyEventMsg:
+    return api.SafetyEventMsg(
+        check=e.check.value,
+        severity=e.severity.name,
+        value=e.value if np.isfinite(e.value) else None,
+        limit=e.limit if np.isfinite(e.limit) else None,
+        t_s=e.t_s if np.isfinite(e.t_s) else 0.0,
+        joint=e.joint_name,
+        surface=e.surface,
+        reason=e.reason,
+    )
+
+
+def serve_forever(settings: ServiceSettings) -> int:
+    """Run until SIGTERM/SIGINT; then a controlled stop and exit code 0."""
+    import signal
+
+    svc = SaroaService(settings)
+    done = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        del frame
+        LOG.info("signal %d: controlled stop", signum)
+        done.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    svc.start()
+    print(json.dumps({"serving": settings.listen, "key_prefix": svc.prefix}), flush=True)
+    while not done.wait(0.5):
+        pass
+    svc.stop("signal")
+    return 0
+
+
+def recordings_in(path: Path) -> list[Path]:
+    """The ``.rrd`` files under a recordings folder, oldest first."""
+    return sorted(path.glob("*.rrd"))
