@@ -241,35 +241,284 @@ def sim_arm(ctx: typer.Context) -> None:
     raise typer.Exit(sim_main(list(ctx.args)))
 
 
+client_app = typer.Typer(no_args_is_help=True, help="Talk to a running saroa serve.")
+app.add_typer(client_app, name="client")
+ConnectOpt = Annotated[str, typer.Option("--connect", help="service endpoint")]
+PrefixOpt = Annotated[str, typer.Option("--key-prefix", help="key prefix")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print the reply as one JSON object")]
+
+
+@app.command()
+def serve(
+    config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
+    listen: Annotated[str | None, typer.Option("--listen", help="zenoh endpoint")] = None,
+    print_config: Annotated[bool, typer.Option(help="print the settings and exit")] = False,
+) -> None:
+    """Run the plan-and-execute service until SIGTERM/SIGINT (then a controlled stop)."""
+    import logging
+
+    from service.server import serve_forever
+    from service.settings import load_settings
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        settings = load_settings(config, listen=listen)
+    except ValueError as exc:
+        fail(str(exc).splitlines()[0] if str(exc) else repr(exc))
+    if print_config:
+        typer.echo(settings.model_dump_json(indent=2))
+        return
+    raise typer.Exit(serve_forever(settings))
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schemas of every zenoh payload."""
+    from service.api import json_schemas
+
+    emit_json(json_schemas())
+
+
+@app.command()
+def replay(
+    file: Annotated[Path, typer.Argument(help="an operation's .rrd recording")],
+    check: Annotated[bool, typer.Option("--check", help="verify and summarise only")] = False,
+) -> None:
+    """Open a recording in the rerun viewer, or check that it loads."""
+    from service.recording import check_recording, open_viewer
+
+    if not file.exists():
+        fail(f"recording {file} does not exist")
+    if check:
+        summary = check_recording(file)
+        typer.echo(f"{summary.status.value}: {summary.reason}")
+        typer.echo(
+            f"chunks {summary.n_chunks}, rows {summary.n_rows}, "
+            f"entities {len(summary.entity_paths)}"
+        )
+        for path in summary.entity_paths:
+            typer.echo(f"  {path}")
+        if not summary.ok:
+            raise typer.Exit(1)
+        return
+    proc = open_viewer(file)
+    raise typer.Exit(proc.wait())
+
+
+def _client(connect: str, prefix: str) -> Any:
+    from service.client import SaroaClient
+
+    try:
+        return SaroaClient(connect, key_prefix=prefix)
+    except RuntimeError as exc:
+        fail(str(exc))
+
+
+def _target(tip: str | None, joints: str | None, label: str) -> Any:
+    from service import api
+
+    if tip and joints:
+        raise BadInput(f"{label}: give a tip or joints, not both")
+    if tip:
+        p = parse_point_mm(tip, f"--{label}")
+        return api.TipTarget(tip_mm=(float(p[0]), float(p[1]), float(p[2])))
+    if joints:
+        parts = joints.split(",")
+        if len(parts) != 5:
+            raise BadInput(f"--{label}-joints: expected 5 comma-separated angles in rad")
+        vals = tuple(float(v) for v in parts)
+        if not all(math.isfinite(v) for v in vals):
+            raise BadInput(f"--{label}-joints: angles must be finite")
+        return api.JointTarget(joints_rad=vals)
+    return None
+
+
+def _plan_request(
+    scene: str,
+    start: str | None,
+    goal: str | None,
+    goal_joints: str | None,
+    planner: str,
+    vel: float,
+    acc: float,
+    plan_only: bool = False,
+) -> Any:
+    from pydantic import ValidationError
+
+    from service import api
+
+    target = _target(goal, goal_joints, "goal")
+    if target is None:
+        raise BadInput("--goal X,Y,Z or --goal-joints is required")
+    try:
+        return api.PlanRequest(
+            scene=scene,
+            start=_target(start, None, "start"),
+            goal=target,
+            planner=planner,
+            velocity_scaling=vel,
+            acceleration_scaling=acc,
+            plan_only=plan_only,
+        )
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        raise BadInput(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+
+
+@client_app.command("plan")
+def client_plan(
+    goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
+    goal_joints: Annotated[str | None, typer.Option(help="goal joints, 5 rad")] = None,
+    start: Annotated[str | None, typer.Option(help="start tip (default: measured)")] = None,
+    scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
+    planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
+    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
+    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    key_prefix: PrefixOpt = "saroa/arm1",
+    as_json: JsonOpt = False,
+) -> None:
+    """Plan (and time) a move; prints the plan id."""
+    from service.client import ServiceError
+
+    try:
+        req = _plan_request(
+            scene, start, goal, goal_joints, planner, velocity_scaling, acceleration_scaling
+        )
+    except BadInput as exc:
+        fail(str(exc))
+    with _client(connect, key_prefix) as c:
+        try:
+            resp = c.plan(req)
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    if as_json:
+        typer.echo(resp.model_dump_json())
+    else:
+        typer.echo(
+            f"{resp.status}: {resp.reason}; plan_id {resp.plan_id}; "
+            f"duration {resp.duration_s} s; planning {resp.planning_time_s * 1e3:.0f} ms"
+        )
+    if resp.status != "success":
+        raise typer.Exit(1)
+
+
+@client_app.command("execute")
+def client_execute(
+    plan_id: Annotated[str | None, typer.Option(help="a stored plan's id")] = None,
+    goal: Annotated[str | None, typer.Option(help="or plan inline: goal tip X,Y,Z mm")] = None,
+    goal_joints: Annotated[str | None, typer.Option(help="goal joints, 5 rad")] = None,
+    scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
+    planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
+    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
+    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
+    preempt: Annotated[bool, typer.Option(help="stop a running operation first")] = False,
+    wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    key_prefix: PrefixOpt = "saroa/arm1",
+    as_json: JsonOpt = False,
+) -> None:
+    """Execute a stored plan or an inline plan request."""
+    from rich.progress import Progress
+
+    from service import api
+    from service.client import ServiceError
+
+    try:
+        plan = None
+        if plan_id is None:
+            plan = _plan_request(
+                scene, None, goal, goal_joints, planner, velocity_scaling, acceleration_scaling
+            )
+        req = api.ExecuteRequest(plan_id=plan_id, plan=plan, preempt=preempt)
+    except (BadInput, ValueError) as exc:
+        fail(str(exc).splitlines()[0])
+    with _client(connect, key_prefix) as c:
+        try:
+            if not wait:
+                resp = c.execute(req)
+                typer.echo(
+                    resp.model_dump_json()
+                    if as_json
+                    else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
+                    f"{resp.operation_id or ''}"
+                )
+                raise typer.Exit(0 if resp.accepted else 1)
+            with Progress(disable=as_json, transient=True) as bar:
+                task = bar.add_task("executing", total=1.0)
+                resp, final = c.execute_and_wait(
+                    req, on_progress=lambda u: bar.update(task, completed=u.progress)
+                )
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    out = {"execute": resp.model_dump(), "final": final.model_dump() if final else None}
+    if as_json:
+        emit_json(out)
+    else:
+        typer.echo(
+            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
+        )
+    raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
+
+
+def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
+    from service.client import ServiceError
+
+    with _client(connect, key_prefix) as c:
+        try:
+            resp = c.state() if name == "state" else c.command(name)
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    if as_json:
+        typer.echo(resp.model_dump_json())
+    elif name == "state":
+        typer.echo(f"{resp.operating_state}: {resp.reason}")
+    else:
+        typer.echo(f"{'ok' if resp.ok else 'refused'}: {resp.reason} ({resp.operating_state})")
+    if name != "state" and not resp.ok:
+        raise typer.Exit(1)
+
+
+def _register(name: str, doc: str) -> None:
+    def cmd(
+        connect: ConnectOpt = "tcp/127.0.0.1:7447",
+        key_prefix: PrefixOpt = "saroa/arm1",
+        as_json: JsonOpt = False,
+    ) -> None:
+        _command(name, connect, key_prefix, as_json)
+
+    cmd.__doc__ = doc
+    client_app.command(name)(cmd)
+
+
+for _name, _doc in (
+    ("cancel", "Controlled stop of the running operation."),
+    ("estop", "Quick stop (CiA 402) now."),
+    ("enable", "Enable the drives (holding position)."),
+    ("disable", "Disable the drives."),
+    ("reset", "Clear a latched safety fault (only if the arm is clean and at rest)."),
+    ("state", "Print the service's state snapshot."),
+):
+    _register(_name, _doc)
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="output folder")] = Path("out"),
+    listen: Annotated[str, typer.Option(help="zenoh endpoint")] = "tcp/127.0.0.1:7447",
 ) -> None:
-    """The main job on the embedded default: plan the bladder scene and draw it."""
-    from service.plots import write_figures
+    """The main job on the embedded default: the service in-process with the simulated arm on
+    the virtual bus; one plan-and-execute over zenoh for the bladder scene; a summary."""
+    from service.demo import run_demo
 
-    ctx = PlanningContext.open("bladder")
-    d = ctx.scene.export()
-    start = np.asarray(d["default_start_mm"], float)
-    goal = np.asarray(d["default_goal_mm"], float)
-    for kind in ("joint", "position"):
-        report = plan_between(ctx, start, goal, kind, 0)
-        res = report.result
-        typer.echo(
-            f"{kind}-space planner: {res.status.value}: {res.reason} "
-            f"(build {report.build_time_s * 1e3:.0f} ms, "
-            f"query {report.planning_time_s * 1e3:.1f} ms)"
-        )
-        if res.ok:
-            m = report.to_json(ctx)["metrics"]
-            typer.echo(
-                f"  psi_ave {m['psi_ave_deg']:.1f} deg, psi_max {m['psi_max_deg']:.1f} deg, "
-                f"max dpsi/ds {m['psi_rate_max_deg_per_mm']:.3f} deg/mm, joint range "
-                + ", ".join(f"{v:.1f}" for v in m["joint_range_deg"])
-                + " deg"
-            )
-    for p in write_figures(ctx, start, goal, out, 0):
-        typer.echo(f"wrote {p}")
+    try:
+        summary = run_demo(out, listen)
+    except RuntimeError as exc:
+        fail(str(exc), code=1)
+    for line in summary.lines():
+        typer.echo(line)
+    if not summary.ok:
+        raise typer.Exit(1)
 
 
 def main() -> None:

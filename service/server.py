@@ -95,6 +95,9 @@ class Operation:
     started_s: float
     last_progress_s: float = 0.0
     result: ExecutionResult | None = None
+    extremes: dict[str, float] = field(
+        default_factory=lambda: {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
+    )
 
 
 @dataclass
@@ -135,6 +138,8 @@ class SaroaService:
     def start(self) -> None:
         """Open the journal, the arm and zenoh; start the worker and supervisor."""
         s = self.settings
+        s.journal_path.parent.mkdir(parents=True, exist_ok=True)
+        s.recordings_dir.mkdir(parents=True, exist_ok=True)
         self.worker = PlanWorker()
         self.journal = Journal(s.journal_path)
         scan = self.journal.scan
@@ -608,15 +613,18 @@ class SaroaService:
         op_id = uuid.uuid4().hex[:12]
         recorder = self._recorder(op_id, stored)
         traj = stored.trajectory
+        extremes = {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
         execution = Execution(
             drv,
             shell,
             traj.q_rad,
             traj.control_period_s,
             shell.stop_ramp_for(traj),
-            on_cycle=self._cycle_logger(recorder, ctx.kin, ctx.scene) if recorder else None,
+            on_cycle=self._cycle_logger(recorder, ctx.kin, ctx.scene, extremes),
         )
-        op = Operation(op_id, stored, execution, shell, recorder, time.monotonic())
+        op = Operation(
+            op_id, stored, execution, shell, recorder, time.monotonic(), extremes=extremes
+        )
         self._operation = op
         self._set_state(OperatingState.BUSY, f"executing {op_id}")
         self._journal(
@@ -664,7 +672,13 @@ class SaroaService:
             self.errors.append(f"recording setup: {exc!r}")
         return rec
 
-    def _cycle_logger(self, rec: OperationRecorder, kin: SaroaKinematics, scene: Any) -> Any:
+    def _cycle_logger(
+        self,
+        rec: OperationRecorder | None,
+        kin: SaroaKinematics,
+        scene: Any,
+        extremes: dict[str, float],
+    ) -> Any:
         t_start: list[float] = []
         model = safety_model(kin, scene)
 
@@ -679,7 +693,10 @@ class SaroaService:
             tip, wrist, d = model.arm.forward5(q)
             pivot = model.arm.pivot_error_mm(wrist, d)
             clear = min(model.clearance.exact(tip, pivot).values(), default=float("nan"))
-            rec.log_cycle(now_s - t_start[0], sp if sp is not None else q, q, pivot, clear)
+            extremes["max_pivot_error_mm"] = max(extremes["max_pivot_error_mm"], pivot)
+            extremes["min_clearance_mm"] = min(extremes["min_clearance_mm"], clear)
+            if rec is not None:
+                rec.log_cycle(now_s - t_start[0], sp if sp is not None else q, q, pivot, clear)
 
         return on_cycle
 
@@ -731,7 +748,11 @@ class SaroaService:
                 result=res.outcome.value,
                 reason=res.reason,
                 safety_event=event_msg,
-                metrics={**summary, "recording": str(op.recorder.path) if op.recorder else None},
+                metrics={
+                    **summary,
+                    **op.extremes,
+                    "recording": str(op.recorder.path) if op.recorder else None,
+                },
             ),
         )
         if res.outcome is Outcome.STOPPED_BY_SAFETY:
