@@ -112,7 +112,11 @@ class MeasuredLike(Protocol):
 
 
 class DriveLike(Protocol):
-    """The fields of ``drivers.base.DriveStatus`` the checks read (``nodes``: ``NodeStatus``)."""
+    """The fields of ``drivers.base.DriveStatus`` the checks read.
+
+    ``nodes``: ``NodeStatus`` values in joint order (node ``k`` drives joint ``k``), as the
+    CANopen driver reports them.
+    """
 
     @property
     def reason(self) -> str: ...

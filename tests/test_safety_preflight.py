@@ -317,3 +317,11 @@ def test_any_sample_moved_within_the_hard_limit_of_the_bladder_is_rejected(
     assert ev.severity is HARD and ev.t_s == pytest.approx(traj.t_s[k])
     assert ev.value == pytest.approx(depth, abs=1e-6)
     assert not report.ok
+
+
+def test_a_single_sample_trajectory_at_the_measured_state_passes() -> None:
+    traj = timed("bladder")
+    one = FakeTrajectory(np.zeros(1), traj.q_rad[:1].copy(), np.zeros((1, 5)), np.zeros((1, 5)))
+    report = _run("bladder", one)
+    assert report.ok, report.reason
+    assert report.n_samples == 1 and Check.TIP_SPEED not in report.worst
