@@ -95,6 +95,16 @@ def run_job(job: PlanJob) -> PlanOutcome:
     return PlanOutcome(res, traj, metrics, plan_time, rm.nodes, rm.edges)
 
 
+def _lower_priority() -> None:
+    """The planning process yields the CPU to the control process (nice 19): on a 2-core
+    machine a busy planner would otherwise delay the SYNC cycle's thread."""
+    import contextlib
+    import os
+
+    with contextlib.suppress(OSError):  # not permitted: planning works, only less politely
+        os.nice(19)
+
+
 def _warm() -> bool:
     from planning.timing import preload
 
@@ -107,7 +117,9 @@ class PlanWorker:
 
     def __init__(self) -> None:
         self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn")
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_lower_priority,
         )
         self._warm = self._pool.submit(_warm)
 

@@ -551,8 +551,24 @@ class SaroaService:
         return stored, response
 
     def execute(self, req: api.ExecuteRequest) -> BaseModel:
-        """Start an execution; answers at once (accepted with an id, or rejected)."""
+        """Start an execution; answers at once (accepted with an id, or rejected).
+
+        A preempting request first stops the running operation (controlled) and waits for
+        the arm to come to rest, then plans from where the arm really is.
+        """
         assert self.rig is not None
+        op = self._operation
+        if op is not None and op.result is None:
+            if not req.preempt:
+                return api.ErrorReply(
+                    error="busy",
+                    message=f"operation {op.operation_id} is running; send cancel, or "
+                    "execute with preempt",
+                )
+            op.execution.cancel("preempted by a new request")
+            op.execution.wait(15.0)
+            self._finish_operation(op)
+            _wait_at_rest(self.rig, 3.0)
         if req.plan is not None:
             stored, response = self.plan(req.plan)
             if stored is None:
@@ -567,17 +583,6 @@ class SaroaService:
             if found is None:
                 return api.ErrorReply(error="not_found", message=f"no plan {req.plan_id!r}")
             stored = found
-        op = self._operation
-        if op is not None and op.result is None:
-            if not req.preempt:
-                return api.ErrorReply(
-                    error="busy",
-                    message=f"operation {op.operation_id} is "
-                    "running; send cancel, or execute with preempt",
-                )
-            op.execution.cancel("preempted by a new request")
-            op.execution.wait(15.0)
-            self._finish_operation(op)
         if self._state is OperatingState.DISABLED:
             return api.ErrorReply(error="faulted", message="drives disabled: send enable")
         assert self._shell is not None
@@ -813,6 +818,15 @@ class SaroaService:
             if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
                 self.rig.driver.quick_stop()
                 self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")
+
+
+def _wait_at_rest(rig: ArmRig, timeout_s: float) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        m = rig.driver.read_state()
+        if m.qd_known and bool(np.all(np.abs(m.qd_rad_s) < 1e-3)):
+            return
+        time.sleep(0.01)
 
 
 def _event_msg(e: SafetyEvent) -> api.SafetyEventMsg:

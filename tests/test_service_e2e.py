@@ -1,0 +1,373 @@
+"""End to end over zenoh on loopback (multicast scouting off): the service with the simulated
+arm on the virtual bus, driven by the Python client exactly as a remote client would."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planning.timing import preload
+from service import api
+from service.client import SaroaClient, ServiceError
+from service.journal import read_journal
+from service.server import SaroaService
+from service.settings import load_settings
+
+preload()
+
+HOME = (810.0, 0.0, -360.0)
+NEAR = [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
+FAR = (700.0, 87.0, -400.0)  # the bladder default goal: a 10 s move around the bladder
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _start_service(d: Path) -> tuple[SaroaService, str]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    s = load_settings(listen=endpoint, recordings_dir=d / "rec", journal_path=d / "j.jsonl")
+    svc = SaroaService(s)
+    svc.start()
+    assert svc.worker is not None
+    svc.worker.wait_ready()
+    return svc, endpoint
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[SaroaService, str]]:
+    svc, endpoint = _start_service(tmp_path_factory.mktemp("svc"))
+    yield svc, endpoint
+    svc.stop("tests done")
+
+
+@pytest.fixture()
+def own_service(tmp_path: Path) -> Iterator[tuple[SaroaService, SaroaClient]]:
+    """A service of its own, for tests that leave the arm latched."""
+    svc, endpoint = _start_service(tmp_path)
+    c = SaroaClient(endpoint, timeout_s=60.0)
+    assert c.command("enable").ok and c.command("reset").ok
+    yield svc, c
+    c.close()
+    svc.stop("test done")
+
+
+def reset_or_pivot_refusal(c: SaroaClient) -> bool:
+    """After a quick stop each joint brakes on its own ramp (0x6085), so the wrist leaves
+    the pivot constraint: reset is then refused, naming the pivot error (recovery needs a
+    wrist realignment move, not yet built). Returns True when reset succeeded."""
+    r = c.command("reset")
+    if r.ok:
+        return True
+    assert "pivot error" in r.reason, r.reason
+    assert c.state().operating_state == "FAULT"
+    return False
+
+
+@pytest.fixture()
+def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
+    _svc, endpoint = service
+    c = SaroaClient(endpoint, timeout_s=60.0)
+    r = c.command("enable")
+    assert r.ok, r.reason
+    r = c.command("reset")
+    assert r.ok, r.reason
+    yield c
+    c.close()
+
+
+def goal(tip: tuple[float, float, float]) -> api.PlanRequest:
+    return api.PlanRequest(goal=api.TipTarget(tip_mm=tip))
+
+
+def wait_for(pred, timeout_s: float = 10.0) -> None:  # type: ignore[no-untyped-def]
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError("condition not met in time")
+
+
+def at_rest(svc: SaroaService) -> bool:
+    assert svc.rig is not None
+    m = svc.rig.driver.read_state()
+    return bool(m.qd_known and np.all(np.abs(m.qd_rad_s) < 1e-3))
+
+
+def test_service_comes_up_disabled_and_latched_and_is_alive(
+    service: tuple[SaroaService, str],
+) -> None:
+    _svc, endpoint = service
+    with SaroaClient(endpoint) as c:
+        assert c.alive()
+        snap = c.state()
+        assert snap.operating_state in ("DISABLED", "ENABLED", "FAULT")
+        assert all(v is not None for v in snap.measured_joints_rad)
+
+
+def test_plan_then_execute_by_id_succeeds(client: SaroaClient, service) -> None:  # type: ignore[no-untyped-def]
+    svc, _ = service
+    p = client.plan(goal(NEAR[0]))
+    assert p.status == "success" and p.plan_id and p.duration_s and p.duration_s > 0
+    assert p.metrics is not None and "psi_ave_deg" in p.metrics
+    resp, final = client.execute_and_wait(api.ExecuteRequest(plan_id=p.plan_id))
+    assert resp.accepted and final is not None
+    assert final.result == "succeeded", final.reason
+    assert final.metrics is not None and final.metrics["max_pivot_error_mm"] < 2.0
+    assert final.metrics["trajectory_setpoints_after_trip"] == 0
+    rec = Path(final.metrics["recording"])
+    assert rec.exists() and rec.suffix == ".rrd"
+    assert client.state().operating_state == "ENABLED"
+    assert at_rest(svc)
+
+
+def test_concurrent_plan_requests_all_answered(service) -> None:  # type: ignore[no-untyped-def]
+    _, endpoint = service
+    out: list[api.PlanResponse | Exception] = []
+
+    def one(tip: tuple[float, float, float]) -> None:
+        with SaroaClient(endpoint, timeout_s=60.0) as c:
+            try:
+                out.append(c.plan(goal(tip)))
+            except Exception as exc:
+                out.append(exc)
+
+    threads = [threading.Thread(target=one, args=(t,)) for t in [*NEAR, FAR]]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(out) == 4
+    assert all(isinstance(r, api.PlanResponse) and r.status == "success" for r in out), out
+    assert len({r.plan_id for r in out if isinstance(r, api.PlanResponse)}) == 4
+
+
+def test_execute_while_busy_is_rejected_and_preempt_stops_the_first(client, service) -> None:  # type: ignore[no-untyped-def]
+    svc, _ = service
+    first = client.execute(api.ExecuteRequest(plan=goal(FAR)))
+    assert first.accepted
+    with pytest.raises(ServiceError) as busy:
+        client.execute(api.ExecuteRequest(plan=goal(NEAR[1])))
+    assert busy.value.error == "busy"
+    time.sleep(1.0)
+    resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[2]), preempt=True))
+    assert resp.accepted and final is not None
+    # the preempted operation ended with a controlled stop, and none of its setpoints after
+    lines = read_journal(svc.settings.journal_path).records
+    res = [
+        r
+        for r in lines
+        if r.get("type") == "operation_result" and r.get("operation_id") == first.operation_id
+    ]
+    assert res and res[-1]["result"] == "cancelled"
+    assert res[-1]["summary"]["trajectory_setpoints_after_trip"] == 0
+    assert res[-1]["summary"]["stop_ramp_setpoints"] > 0
+
+
+def test_cancel_mid_motion_is_a_controlled_stop(client, service) -> None:  # type: ignore[no-untyped-def]
+    svc, _ = service
+    updates: list[api.OperationUpdate] = []
+    done = threading.Event()
+
+    def run() -> None:
+        _, _final = client.execute_and_wait(
+            api.ExecuteRequest(plan=goal(FAR)), on_progress=updates.append
+        )
+        done.set()
+
+    t = threading.Thread(target=run)
+    t.start()
+    wait_for(lambda: any(u.phase == "progress" and u.progress > 0.05 for u in updates))
+    r = client.command("cancel")
+    assert r.ok
+    assert done.wait(30)
+    final = updates[-1]
+    assert final.phase == "final" and final.result == "cancelled"
+    assert final.metrics is not None and final.metrics["stop_ramp_setpoints"] > 0
+    assert final.metrics["trajectory_setpoints_after_trip"] == 0
+    wait_for(lambda: at_rest(svc))
+    assert client.state().operating_state == "ENABLED"  # a cancel is not a fault
+
+
+def test_estop_quick_stops_and_latches_until_reset(own_service) -> None:  # type: ignore[no-untyped-def]
+    svc, client = own_service
+    resp = client.execute(api.ExecuteRequest(plan=goal(FAR)))
+    assert resp.accepted
+    time.sleep(1.0)
+    assert client.command("estop").ok
+    wait_for(lambda: client.state().operating_state == "FAULT")
+    wait_for(lambda: at_rest(svc))
+    with pytest.raises(ServiceError) as faulted:
+        client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
+    assert faulted.value.error == "faulted"
+    if reset_or_pivot_refusal(client):
+        assert client.state().operating_state == "ENABLED"
+
+
+def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: ignore[no-untyped-def]
+    svc, client = own_service
+    events: list[bytes] = []
+    sub = client.session.declare_subscriber(
+        f"{svc.prefix}/safety", lambda s: events.append(s.payload.to_bytes())
+    )
+    updates: list[api.OperationUpdate] = []
+    done = threading.Event()
+
+    def run() -> None:
+        client.execute_and_wait(api.ExecuteRequest(plan=goal(FAR)), on_progress=updates.append)
+        done.set()
+
+    t = threading.Thread(target=run)
+    t.start()
+    wait_for(lambda: any(u.progress > 0.05 for u in updates))
+    assert svc.rig is not None and svc.rig.sim is not None
+    svc.rig.sim.inject_emcy(4, 0x2310)
+    assert done.wait(30)
+    final = updates[-1]
+    assert final.result == "stopped_by_safety"
+    assert final.safety_event is not None and final.safety_event.check in ("emcy", "drive_fault")
+    wait_for(lambda: bool(events))
+    assert json.loads(events[-1])["check"] in ("emcy", "drive_fault")
+    sub.undeclare()
+    assert client.state().operating_state == "FAULT"
+    wait_for(lambda: at_rest(svc))
+    with pytest.raises(ServiceError) as faulted:
+        client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
+    assert faulted.value.error == "faulted"
+    if reset_or_pivot_refusal(client):
+        assert client.state().operating_state == "ENABLED"
+
+
+def test_bad_requests_get_structured_errors(client) -> None:  # type: ignore[no-untyped-def]
+    cases = [
+        ("plan", b"{not json", "malformed_json"),
+        ("plan", b"[1, 2]", "malformed_json"),
+        ("plan", b'{"goal": {"tip_mm": [NaN, 0, -400]}}', "malformed_json"),
+        ("plan", b'{"goal": {"tip_mm": [1, 2]}}', "invalid_request"),
+        ("plan", b'{"goal": {"tip_mm": [700, 87, -400]}, "extra": 1}', "invalid_request"),
+        ("plan", b'{"scene": "kidney", "goal": {"tip_mm": [700, 87, -400]}}', "unknown_scene"),
+        ("plan", b'{"goal": {"tip_mm": [705, -26, -330]}}', "invalid_request"),
+        ("plan", b"x" * (api.MAX_PAYLOAD_BYTES + 1), "payload_too_large"),
+        ("execute", b'{"plan_id": "nope"}', "not_found"),
+        ("execute", b"{}", "invalid_request"),
+    ]
+    for key, payload, error in cases:
+        with pytest.raises(ServiceError) as exc:
+            client.call_raw(key, payload)
+        assert exc.value.error == error, (key, payload[:40], exc.value)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    key=st.sampled_from(["plan", "execute", "cancel", "enable", "reset", "state", "disable"]),
+    payload=st.one_of(
+        st.binary(max_size=256),
+        st.recursive(
+            st.none() | st.booleans() | st.floats() | st.text(max_size=8) | st.integers(),
+            lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+            max_leaves=12,
+        ).map(lambda o: json.dumps(o, allow_nan=True).encode()),
+    ),
+)
+def test_fuzzed_payloads_never_stop_the_service(service, key: str, payload: bytes) -> None:  # type: ignore[no-untyped-def]
+    _svc, endpoint = service
+    with SaroaClient(endpoint, timeout_s=30.0) as c:
+        try:
+            raw = c.call_raw(key, payload)
+            json.loads(raw)  # a reply is JSON
+        except ServiceError as exc:
+            assert exc.error != "timeout", exc
+        assert c.state().operating_state  # still answering
+
+
+def connect_when_up(endpoint: str, timeout_s: float = 60.0) -> SaroaClient:
+    t_end = time.monotonic() + timeout_s
+    while True:
+        try:
+            c = SaroaClient(endpoint, timeout_s=60.0)
+            if c.alive():
+                return c
+            c.close()
+        except RuntimeError:
+            if time.monotonic() > t_end:
+                raise
+        time.sleep(0.2)
+
+
+def _serve(cfg: Path, log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--config", str(cfg)],
+        stdout=log.open("ab"),
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
+
+
+def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "saroa.toml"
+    cfg.write_text(
+        f'listen = "{endpoint}"\nrecordings_dir = "{tmp_path / "rec"}"\n'
+        f'journal_path = "{tmp_path / "journal.jsonl"}"\n'
+    )
+    log = tmp_path / "serve.log"
+    proc = _serve(cfg, log)
+    try:
+        with connect_when_up(endpoint) as c:
+            assert c.command("enable").ok and c.command("reset").ok
+            resp = c.execute(api.ExecuteRequest(plan=goal(FAR)))
+            assert resp.accepted
+            time.sleep(1.5)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+            wait_for(lambda: not c.alive(), 10)  # the liveliness token went with it
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    scan = read_journal(tmp_path / "journal.jsonl")
+    assert scan.seq_contiguous
+    types = [r["type"] for r in scan.records]
+    assert "operation_start" in types and types[0] == "startup"
+    started = [r for r in scan.records if r["type"] == "operation_start"]
+    finished = {r.get("operation_id") for r in scan.records if r["type"] == "operation_result"}
+    assert started[-1]["operation_id"] not in finished  # it died mid-motion: no result record
+    proc2 = _serve(cfg, log)
+    try:
+        with connect_when_up(endpoint) as c:
+            snap = c.state()
+            assert snap.operating_state == "DISABLED" and snap.fault_latched
+            assert snap.operation_id is None
+            m0 = snap.measured_joints_rad
+            time.sleep(0.5)
+            m1 = c.state().measured_joints_rad
+            assert np.allclose(np.asarray(m0, float), np.asarray(m1, float), atol=1e-6)
+            with pytest.raises(ServiceError) as refused:
+                c.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
+            assert refused.value.error == "faulted"
+        proc2.send_signal(signal.SIGTERM)
+        assert proc2.wait(30) == 0
+    finally:
+        if proc2.poll() is None:
+            proc2.kill()
+    scan2 = read_journal(tmp_path / "journal.jsonl")
+    assert scan2.seq_contiguous and len(scan2.records) > len(scan.records)
+    assert scan2.records[-1]["type"] == "shutdown"
