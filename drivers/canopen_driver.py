@@ -971,10 +971,10 @@ class CanopenArmDriver(ArmDriver):
     def _cycle(self, *, send_sync: bool) -> None:
         """One SYNC period: (SYNC), RPDO1 per node, host heartbeat when due. Never raises."""
         try:
-            now = self.clock.monotonic()
+            hook = self._cycle_hook  # read before the clock: a hook installed later must
+            now = self.clock.monotonic()  # never see a time earlier than its installation
             self._tracker.note_sync(now)
             self._watchdog(now)
-            hook = self._cycle_hook
             if hook is not None:
                 try:
                     hook(now)

@@ -174,8 +174,13 @@ class SafetyShell:
         )
         verdict = self.monitor.step(MonitorInputs(setpoint_events=ev, setpoint_q_rad=q_rad), t_s)
         send = self.monitor.gate_setpoint(q_rad)
-        if send and prev is not None and dt_s > 0:
-            self._prev_sp_qd = (np.asarray(q_rad) - np.asarray(prev)) / dt_s
+        if prev_q_rad is None:
+            # the first step starts from the measured position, which is quantised to
+            # encoder counts: its velocity is noise (half a count per period) and must not
+            # feed the next step's acceleration check (at 1 kHz it alone reads ~1.9 rad/s^2)
+            self._prev_sp_qd = None
+        elif send and dt_s > 0:
+            self._prev_sp_qd = (np.asarray(q_rad) - np.asarray(prev_q_rad)) / dt_s
         return self._decide(verdict, send=send)
 
     def _decide(self, verdict: Verdict, *, send: bool) -> GuardDecision:

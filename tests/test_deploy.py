@@ -24,7 +24,10 @@ def test_compose_file_validates() -> None:
         pytest.skip("docker-compose not installed (make hil-deps installs it)")
     out = subprocess.run(
         [exe, "-f", str(ROOT / "docker-compose.yml"), "config"],
-        capture_output=True, text=True, timeout=60, check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert out.returncode == 0, out.stderr
     cfg = yaml.safe_load(out.stdout)
@@ -34,7 +37,11 @@ def test_compose_file_validates() -> None:
     for name in ("saroa", "sim-arm"):
         assert cfg["services"][name]["network_mode"] == "host"  # vcan0 is the host's
     assert cfg["services"]["sim-arm"]["command"][:5] == [
-        "sim-arm", "--interface", "socketcan", "--channel", "vcan0",
+        "sim-arm",
+        "--interface",
+        "socketcan",
+        "--channel",
+        "vcan0",
     ]
 
 
