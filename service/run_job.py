@@ -327,6 +327,7 @@ def _run_on(
         "planning_time_s": plan.planning_time_s,
         "rate_hz": 1.0 / traj.control_period_s,
         "bus_load": rig.config.bus_load.describe(),
+        "sync_source": rig.driver.sync_source.description,
         "preflight": shell.preflight_json(pre),
     }
     if not pre.ok:
