@@ -252,7 +252,7 @@ def gc_frozen() -> Iterator[None]:
     try:
         yield
     finally:
-        gc.unfreeze()
+        gc.unfreeze()  # nested use is fine: unfreezing early only makes collections longer
 
 
 def run(
@@ -301,7 +301,8 @@ def run(
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     try:
-        return _run_on(rig, ctx, plan, traj, inject, inject_at_s, tip_speed_max_mm_s)
+        with gc_frozen():  # from the first SYNC on: no full collection may pause the cycle
+            return _run_on(rig, ctx, plan, traj, inject, inject_at_s, tip_speed_max_mm_s)
     finally:
         rig.close()
 

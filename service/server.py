@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import gc
 import json
 import logging
 import queue
@@ -164,6 +165,7 @@ class SaroaService:
             sniff=False,
         )
         self.rig.driver.start()
+        gc.freeze()  # start-up objects never need scanning; see run_job.gc_frozen
         ctx = self._context("bladder")
         self._shell = self._make_shell(ctx)
         self.session = open_session(
