@@ -231,13 +231,12 @@ def execute_on_rig(
         shell.stop_ramp_for(traj),
         on_cycle=on_cycle,
     )
-    with gc_frozen():
-        ex.start()
-        limit = timeout_s if timeout_s is not None else traj.duration_s + 10.0
-        result = ex.wait(limit)
-        if result is None:
-            ex.estop("execution timed out")
-            result = ex.wait(2.0)
+    ex.start()
+    limit = timeout_s if timeout_s is not None else traj.duration_s + 10.0
+    result = ex.wait(limit)
+    if result is None:
+        ex.estop("execution timed out")
+        result = ex.wait(2.0)
     assert result is not None
     return result
 
@@ -252,7 +251,7 @@ def gc_frozen() -> Iterator[None]:
     try:
         yield
     finally:
-        gc.unfreeze()  # nested use is fine: unfreezing early only makes collections longer
+        gc.unfreeze()
 
 
 def run(
