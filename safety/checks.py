@@ -16,7 +16,7 @@ None, never a print. Severities follow :data:`safety.events.SEVERITY_TABLE`.
   deadline overrun, NaN.
 
 The per-cycle pair runs on Python floats (``safety.geometry``'s scalar models): numpy's
-per-call overhead (1-5 us) would dominate a 5-joint check. ``python -m safety.bench`` prints
+per-call overhead (1-5 us) would dominate a 5-joint check. ``python -m benchmarks.safety`` prints
 its cost per cycle (p50 about 20-25 us along a planned trajectory, 30-50 us with the tip
 within the warning band of an ellipsoidal organ, on the 2-core development machine); the
 tests never assert wall-clock time. :func:`preflight` takes 1.5-3 ms for ~2500 samples.
