@@ -251,6 +251,11 @@ class SafetyMonitor:
         return self._state
 
     @property
+    def last_t_s(self) -> float:
+        """The latest time the monitor was stepped with, s (-inf before the first step)."""
+        return self._last_t_s
+
+    @property
     def latched(self) -> bool:
         """A fault is latched (STOPPING, QUICK_STOPPED or HOLDING_FAULT)."""
         return self._state in LATCHED

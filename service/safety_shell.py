@@ -90,7 +90,7 @@ class SafetyShell:
         self._prev_drive: DriveStatus | None = None
         self._last_measured_q: FloatArray | None = None
         self._prev_sp_qd: FloatArray | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
 
     @classmethod
     def for_context(
@@ -125,9 +125,16 @@ class SafetyShell:
         }
 
     def reset(self, measured: MeasuredState, drive: DriveStatus, t_s: float) -> ResetResult:
-        """Clear a latched fault if the arm's current inputs are clean and it is at rest."""
-        self.on_feedback(measured, drive, None, t_s, 0.0)
-        return self.monitor.reset(t_s)
+        """Clear a latched fault if the arm's current inputs are clean and it is at rest.
+
+        ``t_s`` is only a floor: the monitor may have stepped later from another thread
+        (the service's supervisor), so the check and the reset use the later time.
+        """
+        with self._lock:
+            t = max(t_s, self.monitor.last_t_s)
+            self.streaming = False
+            self.on_feedback(measured, drive, None, t, 0.0)
+            return self.monitor.reset(t)
 
     # ------------------------------------------------------------------ CycleGuard
     def on_feedback(
@@ -139,6 +146,17 @@ class SafetyShell:
         lateness_s: float,
     ) -> GuardDecision:
         """check_measured, then one monitor step."""
+        with self._lock:
+            return self._on_feedback(measured, drive, commanded_q_rad, t_s, lateness_s)
+
+    def _on_feedback(
+        self,
+        measured: MeasuredState,
+        drive: DriveStatus,
+        commanded_q_rad: FloatArray | None,
+        t_s: float,
+        lateness_s: float,
+    ) -> GuardDecision:
         ev = checks.check_measured(
             measured,
             commanded_q_rad,
@@ -161,6 +179,12 @@ class SafetyShell:
         self, q_rad: FloatArray, prev_q_rad: FloatArray | None, dt_s: float, t_s: float
     ) -> GuardDecision:
         """check_setpoint, one monitor step, then the gate."""
+        with self._lock:
+            return self._on_setpoint(q_rad, prev_q_rad, dt_s, t_s)
+
+    def _on_setpoint(
+        self, q_rad: FloatArray, prev_q_rad: FloatArray | None, dt_s: float, t_s: float
+    ) -> GuardDecision:
         prev = prev_q_rad if prev_q_rad is not None else self._last_measured_q
         ev = checks.check_setpoint(
             q_rad,

@@ -442,8 +442,8 @@ class SaroaService:
             if not res.ok:
                 return self._cmd(False, f"cannot re-enable the drives: {res.reason}")
         wait_for_feedback(self.rig)
-        now = time.monotonic()
-        rr = self._shell.reset(drv.read_state(), drv.drive_status(), now)
+        _wait_at_rest(self.rig, 3.0)
+        rr = self._shell.reset(drv.read_state(), drv.drive_status(), time.monotonic())
         if not rr.ok:
             return self._cmd(False, rr.reason)
         self._set_state(OperatingState.ENABLED, "reset: enabled, holding position")

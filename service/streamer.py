@@ -425,6 +425,7 @@ class Execution:
 
     def _finish(self, outcome: Outcome, reason: str) -> None:
         self.phase = Phase.DONE
+        self.guard.streaming = False
         self.driver.set_cycle_hook(None)
         trip_i, trip_dec = self._trip if self._trip is not None else (None, None)
         self.result = ExecutionResult(
