@@ -276,10 +276,13 @@ def _reason(code: int, frac: float) -> str:
     return f"path breaks {INVALID_REASONS[Invalid(int(code))]} at {100.0 * frac:.0f}% of its length"
 
 
-class JointSpacePlanner:
-    """The paper's Riemannian joint-space planner for one scene and set-up."""
+class _RoadmapPlanner:
+    """What both planners share: the roadmap over sampled nodes (Delaunay graph, dense edge
+    checks, edge costs), query-time insertion of the exact endpoints, Dijkstra and the
+    cost-preserving shortcut. Subclasses give the space: ``valid``, ``edge_cost``, the
+    edge check step and how to sample nodes."""
 
-    name = "joint"
+    name = ""
 
     def __init__(
         self, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
@@ -289,6 +292,118 @@ class JointSpacePlanner:
         self.params = params or PlannerParams()
         self.check_scene = scene.inflated(self.params.margin_mm)
         self._roadmap: Roadmap | None = None
+
+    def valid(self, pts: FloatArray) -> IntArray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def edge_cost(self, a: FloatArray, b: FloatArray) -> FloatArray:  # pragma: no cover
+        raise NotImplementedError
+
+    @property
+    def edge_step(self) -> float:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+        pts, owner = _segment_samples(a, b, self.edge_step)
+        bad = self.valid(pts) != 0
+        out = np.ones(a.shape[0], dtype=bool)
+        out[np.unique(owner[bad])] = False
+        return out
+
+    def _sample_nodes(
+        self, lo: FloatArray, hi: FloatArray, rng: np.random.Generator, batch: int
+    ) -> FloatArray:
+        """Rejection sampling of ``n_samples`` valid nodes in the box ``[lo, hi]``."""
+        n = self.params.n_samples
+        found: list[FloatArray] = []
+        count, tries = 0, 0
+        while count < n and tries < 200:
+            cand = rng.uniform(lo, hi, size=(batch * n, 3))
+            ok = cand[self.valid(cand) == 0]
+            found.append(ok)
+            count += ok.shape[0]
+            tries += 1
+        nodes = np.concatenate(found)[:n]
+        if nodes.shape[0] < 4:
+            raise ValueError(f"scene {self.scene.name}: fewer than 4 valid {self.name} nodes")
+        return nodes
+
+    def _graph(self, nodes: FloatArray, stats: dict[str, float]) -> Roadmap:
+        """Delaunay-join the nodes, drop edges that fail the dense check, cost the rest."""
+        edges = _delaunay_edges(Delaunay(nodes))
+        valid = self._edges_valid(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        cut = float(np.mean(~valid))
+        edges = edges[valid]
+        costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        self._roadmap = Roadmap(
+            nodes,
+            edges,
+            costs,
+            cKDTree(nodes),
+            {
+                "nodes": float(nodes.shape[0]),
+                "edges": float(edges.shape[0]),
+                "edges_cut_fraction": cut,
+                **stats,
+            },
+        )
+        return self._roadmap
+
+    def build(self) -> Roadmap:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def roadmap(self) -> Roadmap:
+        """The built roadmap (built on first use)."""
+        return self._roadmap if self._roadmap is not None else self.build()
+
+    def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
+        _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
+        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
+        ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
+        idx = idx[ok]
+        return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
+
+    def _search(self, start: FloatArray, goal: FloatArray) -> tuple[FloatArray | None, float, str]:
+        """Insert the exact endpoints, run Dijkstra, shortcut: (node path, cost, reason)."""
+        rm = self.roadmap
+        n = rm.nodes.shape[0]
+        s_idx, s_cost = self._connect(rm, start)
+        t_idx, t_cost = self._connect(rm, goal)
+        edges = [
+            rm.edges,
+            np.column_stack([np.full(s_idx.size, n), s_idx]),
+            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
+        ]
+        costs = [rm.costs, s_cost, t_cost]
+        if self._edges_valid(start[None], goal[None])[0]:
+            edges.append(np.array([[n, n + 1]]))
+            costs.append(self.edge_cost(start[None], goal[None]))
+        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
+        if not path:
+            return (
+                None,
+                cost,
+                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
+            )
+        poly = np.vstack([rm.nodes, start, goal])[path]
+        if self.params.shortcut:
+            piece = float(
+                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
+            )
+            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, piece)
+        return poly, cost, ""
+
+
+class JointSpacePlanner(_RoadmapPlanner):
+    """The paper's Riemannian joint-space planner for one scene and set-up."""
+
+    name = "joint"
+
+    def __init__(
+        self, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
+    ) -> None:
+        super().__init__(kin, scene, params)
         self.boundary: cspace.BoundaryMesh | None = None
         self.sigma_q_rad = float("nan")
         self._qa: cspace.KDTreeNearest | None = None
@@ -317,12 +432,10 @@ class JointSpacePlanner:
         length = np.sqrt(np.einsum("ni,nij,nj->n", dq, g, dq))
         return np.asarray(length * (1.0 + self.sigma_q_rad / d))
 
-    def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
-        pts, owner = _segment_samples(a, b, self.params.edge_step_rad)
-        bad = self.valid(pts) != 0
-        out = np.ones(a.shape[0], dtype=bool)
-        out[np.unique(owner[bad])] = False
-        return out
+    @property
+    def edge_step(self) -> float:
+        """Edge check resolution, rad (inf-norm over q1..q3)."""
+        return self.params.edge_step_rad
 
     def _sample_box(self) -> tuple[FloatArray, FloatArray]:
         """Bounding box of valid q1..q3 from the mapped free space, clipped to the limits."""
@@ -347,54 +460,17 @@ class JointSpacePlanner:
             self.scene, self.kin, self.boundary, p.sigma_x_mm
         )
         self._qa = cspace.KDTreeNearest(self.boundary.q_rad)
-        rng = np.random.default_rng(p.seed)
         lo, hi = self._sample_box()
-        found: list[FloatArray] = []
-        count, tries = 0, 0
-        while count < p.n_samples and tries < 200:
-            cand = rng.uniform(lo, hi, size=(4 * p.n_samples, 3))
-            ok = cand[self.valid(cand) == 0]
-            found.append(ok)
-            count += ok.shape[0]
-            tries += 1
-        nodes = np.concatenate(found)[: p.n_samples]
-        if nodes.shape[0] < 4:
-            raise ValueError(f"scene {self.scene.name}: fewer than 4 valid configurations")
-        tri = Delaunay(nodes)
-        edges = _delaunay_edges(tri)
-        valid = self._edges_valid(nodes[edges[:, 0]], nodes[edges[:, 1]])
-        cut = float(np.mean(~valid))
-        edges = edges[valid]
-        costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
-        self._roadmap = Roadmap(
+        nodes = self._sample_nodes(lo, hi, np.random.default_rng(p.seed), 4)
+        return self._graph(
             nodes,
-            edges,
-            costs,
-            cKDTree(nodes),
             {
-                "nodes": float(nodes.shape[0]),
-                "edges": float(edges.shape[0]),
-                "edges_cut_fraction": cut,
                 "sigma_q_deg": float(np.degrees(self.sigma_q_rad)),
                 "boundary_vertices": float(self.boundary.q_rad.shape[0]),
             },
         )
-        return self._roadmap
-
-    @property
-    def roadmap(self) -> Roadmap:
-        """The built roadmap (built on first use)."""
-        return self._roadmap if self._roadmap is not None else self.build()
 
     # ---------------------------------------------------------------- query
-    def _connect(self, rm: Roadmap, q: FloatArray) -> tuple[IntArray, FloatArray]:
-        _, nn = rm.tree.query(q, k=min(self.params.connect_k, rm.nodes.shape[0]))
-        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
-        a = np.broadcast_to(q, (idx.size, 3))
-        ok = self._edges_valid(a, rm.nodes[idx])
-        idx = idx[ok]
-        return idx, self.edge_cost(np.broadcast_to(q, (idx.size, 3)), rm.nodes[idx])
-
     def plan_joints(self, q_start_rad: FloatArray, q_goal_rad: FloatArray) -> PlanResult:
         """Plan between two configurations ``(q1, q2, q3)`` (3,) rad."""
         qs = np.asarray(q_start_rad, dtype=np.float64).reshape(3)
@@ -412,33 +488,10 @@ class JointSpacePlanner:
                     f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
                     self.name,
                 )
-        rm = self.roadmap
-        n = rm.nodes.shape[0]
-        s_idx, s_cost = self._connect(rm, qs)
-        t_idx, t_cost = self._connect(rm, qt)
-        edges = [
-            rm.edges,
-            np.column_stack([np.full(s_idx.size, n), s_idx]),
-            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
-        ]
-        costs = [rm.costs, s_cost, t_cost]
-        if self._edges_valid(qs[None], qt[None])[0]:
-            edges.append(np.array([[n, n + 1]]))
-            costs.append(self.edge_cost(qs[None], qt[None]))
-        all_nodes = np.vstack([rm.nodes, qs, qt])
-        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
-        if not path:
-            return PlanResult(
-                PlanStatus.NO_PATH,
-                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
-                self.name,
-            )
-        poly = all_nodes[path]
-        if self.params.shortcut:
-            piece = float(
-                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
-            )
-            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, piece)
+        poly_or_none, cost, why_not = self._search(qs, qt)
+        if poly_or_none is None:
+            return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
+        poly = poly_or_none
         samples, knots, passes, why = spline_with_repair(
             poly, self.valid, self.params.path_step_rad, self.params.repair_passes
         )
@@ -534,7 +587,7 @@ def _verify_clearance(
     )
 
 
-class PositionSpacePlanner:
+class PositionSpacePlanner(_RoadmapPlanner):
     """The paper's baseline: a roadmap in the free cavity, then ``K^-1`` along the path."""
 
     name = "position"
@@ -542,11 +595,7 @@ class PositionSpacePlanner:
     def __init__(
         self, kin: SaroaKinematics, scene: Scene, params: PlannerParams | None = None
     ) -> None:
-        self.kin = kin
-        self.scene = scene
-        self.params = params or PlannerParams()
-        self.check_scene = scene.inflated(self.params.margin_mm)
-        self._roadmap: Roadmap | None = None
+        super().__init__(kin, scene, params)
         self._xa: cKDTree | None = None
 
     def valid(self, x_mm: FloatArray) -> IntArray:
@@ -562,12 +611,10 @@ class PositionSpacePlanner:
             np.linalg.norm(xb - xa, axis=1) * (1.0 + self.params.sigma_x_mm / np.maximum(d, 1e-9))
         )
 
-    def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
-        pts, owner = _segment_samples(a, b, self.params.edge_step_mm)
-        bad = self.valid(pts) != 0
-        out = np.ones(a.shape[0], dtype=bool)
-        out[np.unique(owner[bad])] = False
-        return out
+    @property
+    def edge_step(self) -> float:
+        """Edge check step, mm."""
+        return self.params.edge_step_mm
 
     def build(self) -> Roadmap:
         """Sample the free reachable cavity, Delaunay-join, cost every edge (Eq. cost_x)."""
@@ -585,45 +632,8 @@ class PositionSpacePlanner:
         lo = np.maximum(lo, finite.min(axis=0))
         hi = np.minimum(hi, finite.max(axis=0))
         hi[2] = self.scene.port_mm[2]
-        found: list[FloatArray] = []
-        count, tries = 0, 0
-        while count < p.n_samples and tries < 200:
-            cand = rng.uniform(lo, hi, size=(8 * p.n_samples, 3))
-            ok = cand[self.valid(cand) == 0]
-            found.append(ok)
-            count += ok.shape[0]
-            tries += 1
-        nodes = np.concatenate(found)[: p.n_samples]
-        tri = Delaunay(nodes)
-        edges = _delaunay_edges(tri)
-        valid = self._edges_valid(nodes[edges[:, 0]], nodes[edges[:, 1]])
-        cut = float(np.mean(~valid))
-        edges = edges[valid]
-        costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
-        self._roadmap = Roadmap(
-            nodes,
-            edges,
-            costs,
-            cKDTree(nodes),
-            {
-                "nodes": float(nodes.shape[0]),
-                "edges": float(edges.shape[0]),
-                "edges_cut_fraction": cut,
-            },
-        )
-        return self._roadmap
-
-    @property
-    def roadmap(self) -> Roadmap:
-        """The built roadmap (built on first use)."""
-        return self._roadmap if self._roadmap is not None else self.build()
-
-    def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
-        _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
-        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
-        ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
-        idx = idx[ok]
-        return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
+        nodes = self._sample_nodes(lo, hi, rng, 8)
+        return self._graph(nodes, {})
 
     def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
         """Plan between two tip positions (3,) mm in the patient frame."""
@@ -637,32 +647,10 @@ class PositionSpacePlanner:
                 return pre
             ends.append(np.asarray(x, dtype=np.float64).reshape(3))
         xs, xt = ends
-        rm = self.roadmap
-        n = rm.nodes.shape[0]
-        s_idx, s_cost = self._connect(rm, xs)
-        t_idx, t_cost = self._connect(rm, xt)
-        edges = [
-            rm.edges,
-            np.column_stack([np.full(s_idx.size, n), s_idx]),
-            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
-        ]
-        costs = [rm.costs, s_cost, t_cost]
-        if self._edges_valid(xs[None], xt[None])[0]:
-            edges.append(np.array([[n, n + 1]]))
-            costs.append(self.edge_cost(xs[None], xt[None]))
-        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
-        if not path:
-            return PlanResult(
-                PlanStatus.NO_PATH,
-                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
-                self.name,
-            )
-        poly_x = np.vstack([rm.nodes, xs, xt])[path]
-        if self.params.shortcut:
-            piece = float(
-                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
-            )
-            poly_x = shortcut_path(poly_x, self.edge_cost, self._edges_valid, piece)
+        poly_or_none, cost, why_not = self._search(xs, xt)
+        if poly_or_none is None:
+            return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
+        poly_x = poly_or_none
         step_mm = 0.5 * self.params.edge_step_mm
         samples, knots, passes, why = spline_with_repair(
             poly_x, self.valid, step_mm, self.params.repair_passes
