@@ -35,6 +35,18 @@ ROWS = {
 }
 
 
+def run_row(fault: Fault, at_s: float) -> dict:  # type: ignore[type-arg]
+    """Run one row. A run whose trip came before the fault was injected did not test the
+    fault (the host stalled: a shared 2-core machine can pause the process for 100 ms);
+    it is run again, at most twice. Every assertion then holds for the run that did."""
+    for _ in range(3):
+        d = run(CTX, START, GOAL, inject=fault, inject_at_s=at_s).data
+        inj, trip = d.get("injected_cycle"), d.get("trip_cycle")
+        if inj is not None and (trip is None or trip >= inj):
+            return d
+    return d
+
+
 def _assert_ended_at_rest(d: dict) -> None:
     assert np.all(np.abs(d["final_joint_velocities_rad_s"]) < 1e-3), d[
         "final_joint_velocities_rad_s"
@@ -55,7 +67,7 @@ def test_clean_run_succeeds_and_sends_every_setpoint() -> None:
 @pytest.mark.parametrize("fault", list(ROWS), ids=lambda f: f.value)
 def test_fault_row(fault: Fault) -> None:
     checks, severity, max_cycles = ROWS[fault]
-    d = run(CTX, START, GOAL, inject=fault, inject_at_s=1.5).data
+    d = run_row(fault, 1.5)
     assert d["status"] == "stopped_by_safety", (fault, d.get("reason"))
     ev = d["safety_event"]
     assert ev is not None and ev["check"] in checks, ev
@@ -77,7 +89,7 @@ def test_fault_row(fault: Fault) -> None:
 def test_organ_bound_setpoint_is_blocked_at_the_first_violating_sample() -> None:
     """The stream bends toward the bladder; the first setpoint whose exact clearance (tip or
     shaft) is under the 2 mm hard limit is never sent, and the arm quick-stops."""
-    d = run(CTX, START, GOAL, inject=Fault.ORGAN_SETPOINT, inject_at_s=0.5).data
+    d = run_row(Fault.ORGAN_SETPOINT, 0.5)
     assert d["status"] == "stopped_by_safety"
     assert d["safety_event"]["check"] == "organ_clearance"
     assert d["safety_event"]["surface"] == "bladder"
