@@ -41,16 +41,36 @@ static ptrace_fn real_ptrace;
 static size_t host_xstate_size;
 static unsigned char *pad_buf;
 
+/* CPUID leaf 0xd (size and offset of each XSAVE component), asked once per component:
+ * CPUID traps to the hypervisor here (about 17 us), and this runs on every register write
+ * of every guest syscall, so caching it makes UML's syscalls about 4x cheaper. */
+static unsigned int comp_size[64], comp_offset[64];
+static int comp_known[64];
+
+static void component(unsigned int i, unsigned int *size, unsigned int *offset)
+{
+	if (!comp_known[i]) {
+		unsigned int ecx, edx;
+
+		if (!__get_cpuid_count(0xd, i, &comp_size[i], &comp_offset[i], &ecx, &edx))
+			comp_size[i] = comp_offset[i] = 0;
+		comp_known[i] = 1;
+	}
+	*size = comp_size[i];
+	*offset = comp_offset[i];
+}
+
 /* Clear XSTATE_BV bits of user components that do not fit completely in the first len bytes. */
 static uint64_t features_within(uint64_t bv, size_t len)
 {
 	for (unsigned int i = 2; i < 64; i++) {
-		unsigned int size, offset, ecx, edx;
+		unsigned int size, offset;
 
 		if (!(bv & (UINT64_C(1) << i)))
 			continue;
-		if (!__get_cpuid_count(0xd, i, &size, &offset, &ecx, &edx))
-			continue;
+		component(i, &size, &offset);
+		if (!size && !offset)
+			continue; /* unknown component: leave it as the kernel wrote it */
 		if ((size_t)offset + size > len)
 			bv &= ~(UINT64_C(1) << i);
 	}
