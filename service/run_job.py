@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers import cia402
 from drivers.base import MeasuredState
 from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
@@ -199,12 +200,33 @@ def prepare(
     return report, traj
 
 
-def trajectory_setpoints_after(rig: ArmRig, trip_t_s: float, allowed_counts: list[set[int]]) -> int:
-    """RPDO targets seen on the bus after ``trip_t_s`` that are neither the held target nor a
-    stop-ramp setpoint: setpoints of the interrupted trajectory (counted per frame)."""
+def trajectory_setpoints_after(
+    rig: ArmRig,
+    trip_t_s: float,
+    allowed_counts: list[set[int]],
+    trip_sync_index: int | None = None,
+) -> int:
+    """RPDO targets seen on the bus after the trip that are neither the held target nor a
+    stop-ramp setpoint: setpoints of the interrupted trajectory (counted per frame).
+
+    With ``trip_sync_index`` the trip is located by frame order (the RPDOs that follow the
+    trip cycle's SYNC on the wire), which does not depend on when the sniffer's thread read
+    the frames; otherwise by the sniffer's receive time, which can over-count under load.
+    """
     if rig.sniffer is None:
         return -1
+    cob_to_joint = {cia402.rpdo1_cob_id(n): j for j, n in enumerate(rig.config.node_ids)}
     n = 0
+    if trip_sync_index is not None:
+        syncs = 0
+        for _, cob, data in list(rig.sniffer.frames):
+            if cob == cia402.SYNC_COB_ID:
+                syncs += 1
+            elif syncs > trip_sync_index and cob in cob_to_joint and len(data) >= 4:
+                counts = int.from_bytes(data[:4], "little", signed=True)
+                if counts not in allowed_counts[cob_to_joint[cob]]:
+                    n += 1
+        return n
     for j, node in enumerate(rig.config.node_ids):
         for _, counts in rig.sniffer.rpdo_targets_counts(node, since_s=trip_t_s):
             if counts not in allowed_counts[j]:
@@ -401,7 +423,14 @@ def _run_on(
         data["cycles_to_reaction"] = int(result.trip_cycle - injected)
     if trip_t is not None:
         allowed = shell.allowed_after_trip_counts(rig.config, result)
-        data["trajectory_setpoints_after_trip"] = trajectory_setpoints_after(rig, trip_t, allowed)
+        trip_sync = (
+            result.first_sync_index + result.trip_cycle
+            if result.first_sync_index is not None and result.trip_cycle is not None
+            else None
+        )
+        data["trajectory_setpoints_after_trip"] = trajectory_setpoints_after(
+            rig, trip_t, allowed, trip_sync
+        )
     if result.outcome is Outcome.SUCCEEDED:
         data["status"] = "succeeded"
     return RunReport(data)

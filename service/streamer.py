@@ -174,6 +174,10 @@ class ExecutionResult:
     control_period_s: float
     planned_duration_s: float
     trip_cycle: int | None = None
+    first_sync_index: int | None = None
+    """Index (0-based, since the SYNC source started) of the SYNC sent with cycle 0, when the
+    source counts its cycles (``ThreadSyncSource.cycles``); the trip's SYNC is this plus
+    ``trip_cycle``. Lets a bus sniffer locate the trip by frame order, not by thread time."""
     trip_decision: GuardDecision | None = None
     trajectory_setpoints_after_trip: int = 0
     stop_ramp_setpoints: int = 0
@@ -256,6 +260,7 @@ class Execution:
         self.phase = Phase.RUNNING
         self.k = 0
         self._t0: float | None = None
+        self._first_sync: int | None = None
         self._prev_cycle_s: float | None = None
         self._ramp: FloatArray | None = None
         self._ramp_i = 0
@@ -302,6 +307,9 @@ class Execution:
             return
         if self._t0 is None:
             self._t0 = now_s
+            source = getattr(self.driver, "sync_source", None)
+            cycles = getattr(source, "cycles", None)
+            self._first_sync = cycles if isinstance(cycles, int) else None
         i = self.log.n
         t_plan = self._t0 + i * self.period_s
         # lateness against the previous cycle's start plus one period (the SYNC source runs
@@ -435,6 +443,7 @@ class Execution:
             control_period_s=self.period_s,
             planned_duration_s=(self.q.shape[0] - 1) * self.period_s,
             trip_cycle=trip_i,
+            first_sync_index=self._first_sync,
             trip_decision=trip_dec,
             trajectory_setpoints_after_trip=self._counts["after"],
             stop_ramp_setpoints=self._counts["ramp"],
