@@ -458,8 +458,8 @@ class SaroaService:
         m = self.rig.driver.read_state()
         op = self._operation
         sp = None
-        if op is not None and op.execution._last_sent is not None:
-            sp = [float(v) for v in op.execution._last_sent]
+        if op is not None and op.execution.last_setpoint is not None:
+            sp = [float(v) for v in op.execution.last_setpoint]
         ev = self._last_event
         return api.StateSnapshot(
             operating_state=self._state.value,
@@ -796,7 +796,7 @@ class SaroaService:
         )
         op = self._operation
         if op is not None and op.result is None:
-            sp = op.execution._last_sent
+            sp = op.execution.last_setpoint
             if sp is not None:
                 self._publish(
                     "setpoint_js", api.JointStateMsg(t_s=now, position_rad=[float(v) for v in sp])

@@ -297,6 +297,11 @@ class Execution:
         return self.result
 
     @property
+    def last_setpoint(self) -> FloatArray | None:
+        """The latest setpoint sent (5,) rad, or None before the first."""
+        return self._last_sent
+
+    @property
     def progress(self) -> float:
         """Fraction of the trajectory's setpoints sent, 0..1."""
         return float(min(self.k / max(self.q.shape[0], 1), 1.0))
