@@ -461,7 +461,8 @@ def check_measured(
     ``prev_drive``: the previous cycle's, to see EMCY records and CAN error counters that are
     new. ``t_s``: now, s. ``lateness_s``: how late this cycle started against its deadline, s.
 
-    Findings (severity): NON_FINITE (HARD), DEADLINE (WARNING / SOFT), FEEDBACK_AGE (HARD),
+    Findings (severity): NON_FINITE (HARD), DEADLINE (WARNING / SOFT / HARD beyond the
+    feedback watchdog ``feedback_age_max_s``), FEEDBACK_AGE (HARD),
     JOINT_POSITION (HARD, + ``measured_joint_limit_tolerance_rad``), JOINT_VELOCITY (HARD,
     measured speed over the limit + ``measured_velocity_tolerance``), PIVOT_ERROR and
     ORGAN_CLEARANCE of the measured configuration (HARD / WARNING), FOLLOWING_ERROR (WARNING
@@ -479,10 +480,17 @@ def check_measured(
         why = f"cycle lateness {lateness_s} s is not finite {_at(now)}"
         out.add(Check.NON_FINITE, HARD, lateness_s, 0.0, "s", why)
     elif lateness_s > limits.deadline_warning_s:
-        soft = lateness_s > limits.deadline_overrun_max_s
-        lim = limits.deadline_overrun_max_s if soft else limits.deadline_warning_s
-        why = f"control cycle {lateness_s * 1e3:.2f} ms late > {lim * 1e3:.2f} ms {_at(now)}"
-        out.add(Check.DEADLINE, SOFT if soft else WARNING, lateness_s, lim, "s", why)
+        # later than the feedback watchdog: the loop was blind for longer than a stale
+        # measurement is allowed to be (and the drives may have stopped on their own)
+        blind_s = max(limits.feedback_age_max_s, limits.deadline_overrun_max_s)
+        if lateness_s > blind_s:
+            sev, lim, what = HARD, blind_s, " (the feedback watchdog)"
+        elif lateness_s > limits.deadline_overrun_max_s:
+            sev, lim, what = SOFT, limits.deadline_overrun_max_s, ""
+        else:
+            sev, lim, what = WARNING, limits.deadline_warning_s, ""
+        why = f"control cycle {lateness_s * 1e3:.2f} ms late > {lim * 1e3:.2f} ms{what} {_at(now)}"
+        out.add(Check.DEADLINE, sev, lateness_s, lim, "s", why)
     # --- feedback ----------------------------------------------------------------------------
     age_max = limits.feedback_age_max_s
     if not _status_ok(measured.status):

@@ -145,7 +145,7 @@ class SafetyLimits(BaseModel):
         2 * CONTROL_PERIOD_S,
         gt=0,
         description="A cycle later than this is SOFT (controlled stop), s (two periods: a "
-        "setpoint missed twice in a row).",
+        "setpoint missed twice in a row). Later than feedback_age_max_s is HARD.",
     )
     require_operation_enabled: bool = Field(
         True,

@@ -135,7 +135,7 @@ SEVERITY_TABLE: dict[Check, str] = {
     "ENABLED, the driver's watchdog tripped, or its receive thread dead",
     Check.BUS_ERROR: "SOFT: CAN rx/tx error counters increased since the last cycle",
     Check.DEADLINE: "WARNING late by more than the warning; SOFT late by more than the "
-    "maximum overrun",
+    "maximum overrun; HARD late by more than the feedback watchdog (the loop was blind)",
     Check.CLOCK: "HARD: time not increasing at the monitor, a setpoint step not positive, or "
     "a negative feedback age",
     Check.STARTUP: "HARD (latched): a freshly constructed monitor holds until reset",

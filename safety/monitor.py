@@ -58,6 +58,15 @@ Following error persistence (0x6066 following error time out): ``check_measured`
 joint beyond the window (0x6065) as a WARNING; the monitor escalates it to HARD when the
 same joint has been beyond the window, in every feedback check, for at least
 ``following_error_timeout_s``.
+
+**The cause of a trip** is its root, not the first finding listed: when one step holds several
+findings of the trip's severity, :data:`CAUSE_RANK` picks the one whose failure makes the
+others' inputs suspect. Corrupt inputs (NaN, clock, format) come first; then a broken link
+between host and drives (a late cycle, stale feedback, a lost heartbeat, the bus); then what
+the drives report of themselves (drive fault, EMCY); then the host's own checks of the
+geometry and limits, in the order the checks list them. After a host stall, say, the drives
+have quick-stopped each on its own ramp, so the measured wrist is off the pivot: the stall is
+the cause, the pivot error its consequence. Every finding stays in ``Verdict.events``.
 """
 
 from __future__ import annotations
@@ -84,6 +93,28 @@ __all__ = [
 ]
 
 HISTORY_MAX = 256
+
+# lower rank = closer to the root; checks not listed rank last, in their listed order
+CAUSE_RANK: dict[Check, int] = {
+    Check.NON_FINITE: 0,
+    Check.CLOCK: 0,
+    Check.TRAJECTORY_FORMAT: 0,
+    Check.DEADLINE: 1,
+    Check.FEEDBACK_AGE: 1,
+    Check.HEARTBEAT: 1,
+    Check.BUS_ERROR: 1,
+    Check.DRIVE_FAULT: 2,
+    Check.EMCY: 2,
+}
+_RANK_LAST = 3
+
+
+def root_cause(findings: Sequence[SafetyEvent]) -> SafetyEvent:
+    """The finding of ``findings`` (non-empty, one severity) that caused the others: the
+    lowest :data:`CAUSE_RANK`, ties to the first listed."""
+    return min(findings, key=lambda e: CAUSE_RANK.get(e.check, _RANK_LAST))
+
+
 """Trips kept in :attr:`SafetyMonitor.trips` (oldest dropped first)."""
 
 
@@ -317,10 +348,10 @@ class SafetyMonitor:
                 worst = sev
         if hard:
             if self._state is not MonitorState.QUICK_STOPPED:
-                self._latch(MonitorState.QUICK_STOPPED, hard[0])
+                self._latch(MonitorState.QUICK_STOPPED, root_cause(hard))
         elif soft:
             if self._state in (MonitorState.NORMAL, MonitorState.WARNING):
-                self._latch(MonitorState.STOPPING, soft[0])
+                self._latch(MonitorState.STOPPING, root_cause(soft))
         elif self._state in (MonitorState.NORMAL, MonitorState.WARNING):
             self._state = MonitorState.WARNING if worst is Severity.WARNING else MonitorState.NORMAL
         if self._state is MonitorState.STOPPING and inputs.at_rest and not hard:

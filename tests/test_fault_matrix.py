@@ -31,7 +31,8 @@ ROWS = {
     Fault.HEARTBEAT_LOSS: ({"heartbeat"}, "HARD", 70),
     Fault.STUCK_JOINT: ({"following_error", "pivot_error"}, "HARD", 40),
     Fault.PIVOT_DRIFT: ({"pivot_error"}, "HARD", 60),
-    Fault.HOST_STALL: ({"feedback_age", "deadline", "heartbeat", "drive_fault"}, None, 2),
+    # the stall is the cause, not what the drives' own quick stops did to the pivot meanwhile
+    Fault.HOST_STALL: ({"deadline"}, "HARD", 2),
 }
 
 
@@ -71,8 +72,7 @@ def test_fault_row(fault: Fault) -> None:
     assert d["status"] == "stopped_by_safety", (fault, d.get("reason"))
     ev = d["safety_event"]
     assert ev is not None and ev["check"] in checks, ev
-    if severity is not None:
-        assert ev["severity"] == severity
+    assert ev["severity"] == severity
     assert ev["reason"] and ev["t_s"] is not None
     assert d["injected_cycle"] is not None and d["trip_cycle"] is not None
     assert 0 <= d["cycles_to_reaction"] <= max_cycles, d["cycles_to_reaction"]

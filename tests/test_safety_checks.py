@@ -342,6 +342,12 @@ MEASURED_CASES: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
          "reason": "control cycle 9.00 ms late > 8.00 ms"},
     ),
     (
+        "cycle late beyond the feedback watchdog (the loop was blind)",
+        {"late": 0.013},
+        {"check": Check.DEADLINE, "severity": HARD, "value": 0.013, "limit": 0.012,
+         "reason": "control cycle 13.00 ms late > 12.00 ms (the feedback watchdog)"},
+    ),
+    (
         "lateness NaN",
         {"late": math.nan},
         {"check": Check.NON_FINITE, "severity": HARD, "reason": "cycle lateness nan"},

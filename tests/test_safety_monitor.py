@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from safety.checks import check_setpoint
 from safety.config import SafetyLimits
 from safety.events import Check, SafetyEvent, Severity
-from safety.monitor import Action, MonitorInputs, MonitorState, SafetyMonitor
+from safety.monitor import CAUSE_RANK, Action, MonitorInputs, MonitorState, SafetyMonitor
 from tests.test_safety_common import LIMITS, pose_near_organ, world
 
 S = MonitorState
@@ -161,6 +161,51 @@ def test_hard_finding_quick_stops_and_latches() -> None:
     v = m.step(clean(at_rest=True), 0.012)
     assert v.state is S.QUICK_STOPPED  # clean does not release
     assert m.reset(0.012).ok
+
+
+def test_the_cause_of_a_trip_is_the_root_finding_not_the_first_listed() -> None:
+    """After a host stall the drives have quick-stopped on their own ramps: the measured
+    wrist is off the pivot in the same step that shows the stall. The stall is the cause."""
+    m = running()
+    pivot = ev(Check.PIVOT_ERROR, HARD, value=4.9, limit=2.0)
+    emcy = ev(Check.EMCY, HARD, value=0x8130, limit=0.0, units="code")
+    stale = ev(Check.FEEDBACK_AGE, HARD, value=0.6, limit=0.04, units="s")
+    v = m.step(with_events(pivot, emcy, stale, q=Q0), 0.004)
+    assert v.state is S.QUICK_STOPPED and v.cause is stale
+    assert {e.check for e in v.events} >= {Check.PIVOT_ERROR, Check.EMCY, Check.FEEDBACK_AGE}
+    m2 = running()
+    assert m2.step(with_events(pivot, emcy, q=Q0), 0.004).cause is emcy
+    # ties keep the listed order; a cause is only ever chosen among the step's worst findings
+    m3 = running()
+    organ = ev(Check.ORGAN_CLEARANCE, HARD)
+    v3 = m3.step(with_events(pivot, organ, ev(Check.DEADLINE, SOFT), q=Q0), 0.004)
+    assert v3.cause is pivot
+
+
+@PROPS
+@given(
+    st.lists(
+        st.tuples(st.sampled_from(list(Check)), st.sampled_from([WARNING, SOFT, HARD])),
+        min_size=1,
+        max_size=8,
+    )
+)
+def test_the_cause_is_a_worst_finding_of_minimal_rank(
+    findings: list[tuple[Check, Severity]],
+) -> None:
+    events = [ev(c, sev) for c, sev in findings]
+    worst = max(sev for _, sev in findings)
+    v = running().step(with_events(*events, q=Q0), 0.004)
+    if worst is WARNING:
+        assert v.cause is None and v.state is S.WARNING
+        return
+    assert v.cause is not None and v.cause.severity is worst
+    ranks = [CAUSE_RANK.get(e.check, 3) for e in events if e.severity is worst]
+    assert CAUSE_RANK.get(v.cause.check, 3) == min(ranks)
+    first = next(
+        e for e in events if e.severity is worst and CAUSE_RANK.get(e.check, 3) == min(ranks)
+    )
+    assert v.cause is first
 
 
 def test_hard_during_a_controlled_stop_escalates_to_quick_stop() -> None:
