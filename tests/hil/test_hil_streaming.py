@@ -325,6 +325,30 @@ def test_kill_9_mid_trajectory_drives_quick_stop_themselves(
     assert moved.max() < 0.05, moved
 
 
+def _xfail_if_the_stop_landed_late(s: Session, t_stop: float, t_cont: float) -> None:
+    """A stopped process sends nothing, so RPDOs on the wire well after SIGSTOP mean the
+    stop had not taken effect yet: a starved user-mode Linux guest runs the run process's
+    backlog of SYNC cycles first (seen: six quick-stop cycles 1 ms apart). That is the
+    guest's scheduling, and xfails, but only if those frames are stop commands or hold the
+    last target: a frame that moves the arm on along the trajectory fails, on any backend."""
+    late_by_node = {n: [r for r in s.rpdo(n) if t_stop + 0.05 < r[0] < t_cont] for n in NODES}
+    if not any(late_by_node.values()):
+        return
+    for node, late in late_by_node.items():
+        before = [target for t, target, _ in s.rpdo(node) if t < t_stop + 0.05]
+        step = abs(before[-1] - before[-2]) if len(before) > 1 else 0
+        for t, target, cw in late:
+            holding = abs(target - before[-1]) <= step + 2
+            assert cw != cia402.CW_ENABLE_OPERATION or holding, (node, t - t_stop, target)
+    first = min(r[0] for late in late_by_node.values() for r in late) - t_stop
+    cws = sorted({f"0x{r[2]:04x}" for late in late_by_node.values() for r in late})
+    assert s.result.backend == "uml", f"RPDOs {first * 1e3:.0f} ms after SIGSTOP: {cws}"
+    pytest.xfail(
+        f"user-mode Linux ran the run process {first * 1e3:.0f} ms past SIGSTOP (its RPDOs, "
+        f"controlwords {', '.join(cws)}, held the last targets): the stop landed late"
+    )
+
+
 def test_host_stall_sync_goes_on_drives_quick_stop_on_heartbeat_loss(
     uml: BoundRunner, plan_path: list[list[float]]
 ) -> None:
@@ -345,6 +369,7 @@ def test_host_stall_sync_goes_on_drives_quick_stop_on_heartbeat_loss(
     print(f"[stop] SYNC while the run process was stopped: {len(stalled)} of {expected:.0f}")
     assert len(stalled) >= 0.5 * expected, stalled
     assert np.diff(np.r_[t_stop, stalled, t_cont]).max() < 0.3
+    _xfail_if_the_stop_landed_late(s, t_stop, t_cont)
     for node in NODES:  # the host was silent during the stall, and sent no trajectory after it
         rpdo = s.rpdo(node)
         assert [r for r in rpdo if t_stop + 0.05 < r[0] < t_cont] == [], node
