@@ -60,6 +60,20 @@ class SafetyLimits(BaseModel):
         "below 1e-5 mm, so 1 mm measured means calibration drift or a lagging wrist.",
     )
 
+    realign_pivot_error_max_mm: float = Field(
+        10.0,
+        gt=0,
+        description="A realignment move (``recover``) is refused when the measured pivot "
+        "error is larger than this, mm: the shaft is that far off the port (a 10-12 mm "
+        "trocar), and staff must withdraw and re-dock the instrument by hand.",
+    )
+    realign_pivot_slack_mm: float = Field(
+        0.25,
+        gt=0,
+        description="While a realignment runs, the pivot limit is its starting error plus "
+        "this, mm (encoder quantisation and lag as it starts); above it, HARD.",
+    )
+
     # --- joints -----------------------------------------------------------------------
     joint_limit_tolerance_rad: float = Field(
         1e-6,
@@ -167,6 +181,11 @@ class SafetyLimits(BaseModel):
         if self.pivot_error_warning_mm > self.pivot_error_hard_mm:
             raise ValueError(
                 f"pivot_error_warning_mm = {self.pivot_error_warning_mm} mm must be <= "
+                f"pivot_error_hard_mm = {self.pivot_error_hard_mm} mm"
+            )
+        if self.realign_pivot_error_max_mm < self.pivot_error_hard_mm:
+            raise ValueError(
+                f"realign_pivot_error_max_mm = {self.realign_pivot_error_max_mm} mm must be >= "
                 f"pivot_error_hard_mm = {self.pivot_error_hard_mm} mm"
             )
         if self.following_error_hard_rad < self.following_error_window_rad:
