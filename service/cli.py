@@ -461,6 +461,53 @@ def client_execute(
     raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
 
 
+@client_app.command("recover")
+def client_recover(
+    wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    key_prefix: PrefixOpt = "saroa/arm1",
+    as_json: JsonOpt = False,
+) -> None:
+    """After a stop left the forceps axis off the port (reset refused with the pivot error):
+    realign it with a short monitored move, then reset."""
+    from rich.progress import Progress
+
+    from service.client import ServiceError
+
+    with _client(connect, key_prefix) as c:
+        try:
+            if not wait:
+                resp = c.recover()
+                typer.echo(
+                    resp.model_dump_json()
+                    if as_json
+                    else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
+                    f"{resp.operation_id or ''}"
+                )
+                raise typer.Exit(0 if resp.accepted else 1)
+            with Progress(disable=as_json, transient=True) as bar:
+                task = bar.add_task("realigning", total=1.0)
+                resp, final = c.recover_and_wait(
+                    on_progress=lambda u: bar.update(task, completed=u.progress)
+                )
+            state = c.state()
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    out = {
+        "recover": resp.model_dump(),
+        "final": final.model_dump() if final else None,
+        "state": state.model_dump(),
+    }
+    if as_json:
+        emit_json(out)
+    else:
+        typer.echo(
+            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
+            f" ({state.operating_state}: {state.reason})"
+        )
+    raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
+
+
 def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
     from service.client import ServiceError
 

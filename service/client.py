@@ -93,6 +93,13 @@ class SaroaClient:
                 return True
         return False
 
+    def recover(self) -> api.ExecuteResponse:
+        """``recover``: after a stop left the forceps axis off the port, realign it (a short
+        move under the safety monitor) and, when it ends aligned, reset. Accepted at once
+        with an operation id, or rejected with the reason."""
+        out: api.ExecuteResponse = self._call("recover", api.CommandRequest(), api.ExecuteResponse)
+        return out
+
     def execute_and_wait(
         self,
         req: api.ExecuteRequest,
@@ -101,6 +108,23 @@ class SaroaClient:
         timeout_s: float = 300.0,
     ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
         """Execute and follow ``operation/<id>`` to its final update."""
+        return self._follow(lambda: self.execute(req), on_progress, timeout_s)
+
+    def recover_and_wait(
+        self,
+        *,
+        on_progress: Callable[[api.OperationUpdate], None] | None = None,
+        timeout_s: float = 60.0,
+    ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
+        """``recover`` and follow its operation to the final update."""
+        return self._follow(self.recover, on_progress, timeout_s)
+
+    def _follow(
+        self,
+        start: Callable[[], api.ExecuteResponse],
+        on_progress: Callable[[api.OperationUpdate], None] | None,
+        timeout_s: float,
+    ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
         updates: queue.Queue[api.OperationUpdate] = queue.Queue(maxsize=1000)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -111,7 +135,7 @@ class SaroaClient:
 
         sub = self.session.declare_subscriber(f"{self.prefix}/operation/*", on_sample)
         try:
-            resp = self.execute(req)
+            resp = start()
             if not resp.accepted or resp.operation_id is None:
                 return resp, None
             deadline = time.monotonic() + timeout_s

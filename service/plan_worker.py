@@ -112,14 +112,42 @@ def _warm() -> bool:
     return True
 
 
+def _exit_with_parent(parent_pid: int, poll_s: float = 0.5) -> None:
+    """Exit when the service process is gone (kill -9 leaves no one to shut the pool down,
+    and the pool's queue never reports it: the orphan would wait forever)."""
+    import os
+    import time
+
+    while True:
+        time.sleep(poll_s)
+        if os.getppid() != parent_pid:
+            os._exit(0)
+
+
+def _init_worker(parent_pid: int) -> None:
+    """The planning process's start-up: lower its priority, and follow its parent out."""
+    import threading
+
+    _lower_priority()
+    threading.Thread(
+        target=_exit_with_parent, args=(parent_pid,), name="parent-watch", daemon=True
+    ).start()
+
+
 class PlanWorker:
-    """One planning process; :meth:`submit` returns a future of :class:`PlanOutcome`."""
+    """One planning process; :meth:`submit` returns a future of :class:`PlanOutcome`.
+
+    The process exits by itself within about half a second when the service process dies
+    (:func:`_exit_with_parent`)."""
 
     def __init__(self) -> None:
+        import os
+
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=_lower_priority,
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
         self._warm = self._pool.submit(_warm)
 

@@ -35,11 +35,13 @@ from pydantic import BaseModel
 from drivers.base import MeasuredState
 from planning.kinematics import SaroaKinematics
 from planning.planner import PlanStatus
+from planning.realign import RealignStatus, plan_realignment
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
 from planning.timing import Trajectory
 from safety.checks import safety_model
 from safety.events import SafetyEvent
+from safety.realign import preflight_realignment
 from service import api
 from service.arm_rig import ArmRig, open_rig
 from service.journal import Journal
@@ -60,6 +62,19 @@ LOG = logging.getLogger("saroa.service")
 HOME_TIP_MM = (810.0, 0.0, -360.0)
 
 
+QUERYABLES = (
+    "plan",
+    "execute",
+    "recover",
+    "cancel",
+    "estop",
+    "enable",
+    "disable",
+    "reset",
+    "state",
+)
+
+
 class OperatingState(enum.Enum):
     """CRTK-style operating state."""
 
@@ -72,16 +87,18 @@ class OperatingState(enum.Enum):
 
 @dataclass
 class StoredPlan:
-    """A plan kept for a later ``execute`` by id."""
+    """A plan kept for a later ``execute`` by id; or a realignment (``kind="realign"``,
+    no request, response or planner result: see :meth:`SaroaService.recover`)."""
 
     plan_id: str
-    request: api.PlanRequest
+    request: api.PlanRequest | None
     ctx: PlanningContext
     trajectory: Trajectory
-    response: api.PlanResponse
+    response: api.PlanResponse | None
     result: Any
     roadmap_nodes: FloatArray
     roadmap_edges: NDArray[np.int_]
+    kind: str = "plan"
 
 
 @dataclass
@@ -171,7 +188,7 @@ class SaroaService:
         self.session = open_session(
             mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
         )
-        for name in ("plan", "execute", "cancel", "estop", "enable", "disable", "reset", "state"):
+        for name in (*QUERYABLES,):
             self._decls.append(
                 self.session.declare_queryable(f"{self.prefix}/{name}", self._on_query(name))
             )
@@ -368,6 +385,8 @@ class SaroaService:
                 return self.execute(ereq)
             creq = api.parse_payload(payload, api.CommandRequest)
             self._journal("request", kind=kind, request=creq.model_dump())
+            if kind == "recover":
+                return self.recover()
             return self._command(kind)
         except api.PayloadError as exc:
             self._journal("request", kind=kind, rejected=exc.reply.message)
@@ -448,6 +467,120 @@ class SaroaService:
             return self._cmd(False, rr.reason)
         self._set_state(OperatingState.ENABLED, "reset: enabled, holding position")
         return self._cmd(True, rr.reason)
+
+    def recover(self) -> BaseModel:
+        """Realign the forceps axis through the port after a stop left it off, then reset.
+
+        A quick stop brakes each drive on its own ramp, so the arm can stop with the pivot
+        error over its hard limit, and ``reset`` refuses. ``recover`` plans the short move
+        back onto the pivot constraint (:func:`planning.realign.plan_realignment`, at a
+        quarter of the limits), preflights it (:func:`safety.realign.preflight_realignment`:
+        every normal check, the pivot limit widened only to the starting error, the error
+        never rising), clears the latch under those limits only if every other input is
+        clean and the arm is at rest (the evidence ``reset`` needs), and streams it under a
+        monitor of its own. It is an operation like an execution (``operation/<id>``,
+        cancel, estop). When it ends aligned, a monitor with the normal limits is reset and
+        the arm is ENABLED; otherwise the arm is FAULT, latched. Answers at once with
+        accepted and an operation id, or rejected with the reason.
+        """
+        assert self.rig is not None and self._shell is not None
+        op = self._operation
+        if op is not None and op.result is None:
+            return api.ErrorReply(error="busy", message=f"operation {op.operation_id} is running")
+        if self._state is OperatingState.DISABLED:
+            return api.ErrorReply(error="faulted", message="drives disabled: send enable")
+        drv = self.rig.driver
+        from drivers.canopen_driver import Lifecycle
+
+        if drv.lifecycle is not Lifecycle.ACTIVE:
+            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
+            if not res.ok:
+                return api.ErrorReply(
+                    error="faulted", message=f"cannot re-enable the drives: {res.reason}"
+                )
+        wait_for_feedback(self.rig)
+        _wait_at_rest(self.rig, 3.0)
+        m = drv.read_state()
+        if not m.ok:
+            return api.ErrorReply(error="faulted", message=f"no valid feedback: {m.reason}")
+        shell = self._shell
+        ctx = next(c for c in self._contexts.values() if c.scene is shell.scene)
+        q0 = np.asarray(m.q_rad, dtype=np.float64)
+        plan = plan_realignment(
+            q0,
+            ctx.kin,
+            ctx.robot,
+            control_period_s=self.settings.control_period_s,
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        if plan.status is RealignStatus.NOT_NEEDED:
+            return api.ExecuteResponse(accepted=False, reason=f"{plan.reason}; send reset")
+        if not plan.ok or plan.trajectory is None:
+            return api.ExecuteResponse(accepted=False, reason=plan.reason)
+        now = time.monotonic()
+        pre, run_limits = preflight_realignment(
+            plan.trajectory, ctx.kin, ctx.scene, shell.limits, q0, now
+        )
+        if not pre.ok or run_limits is None:
+            self._journal("operation_result", kind="realign", result="rejected", reason=pre.reason)
+            return api.ExecuteResponse(accepted=False, reason=f"preflight: {pre.reason}")
+        realign_shell = SafetyShell(
+            ctx.kin, ctx.scene, run_limits, t_s=now, on_event=self._on_safety_event
+        )
+        rr = realign_shell.reset(m, drv.drive_status(), now)
+        if not rr.ok:
+            return api.ExecuteResponse(
+                accepted=False, reason=f"cannot start the realignment: {rr.reason}"
+            )
+        empty = np.zeros((0, 5))
+        stored = StoredPlan(
+            f"realign-{uuid.uuid4().hex[:8]}",
+            None,
+            ctx,
+            plan.trajectory,
+            None,
+            plan,
+            empty,
+            np.zeros((0, 2), dtype=np.int_),
+            kind="realign",
+        )
+        self._journal(
+            "realign",
+            strategy=plan.strategy,
+            pivot_error_start_mm=plan.pivot_error_start_mm,
+            tip_shift_max_mm=plan.tip_shift_max_mm,
+            pivot_limit_mm=run_limits.pivot_error_hard_mm,
+        )
+        self._shell = realign_shell
+        reply = self._start_operation(stored)
+        if not (isinstance(reply, api.ExecuteResponse) and reply.accepted):
+            self._shell = shell  # nothing moved: the latched normal monitor stays
+            return reply
+        return reply.model_copy(update={"reason": f"accepted: realignment: {plan.reason}"})
+
+    def _end_realignment(self, op: Operation, res: ExecutionResult) -> None:
+        """After a realignment: back to a monitor with the normal limits, reset if aligned."""
+        assert self.rig is not None
+        drv = self.rig.driver
+        normal = self._make_shell(op.plan.ctx)
+        normal.trips.extend(e for e in op.shell.trips if e.check.value != "startup")
+        self._shell = normal
+        if res.outcome is not Outcome.SUCCEEDED:
+            why = f"realignment {res.outcome.value}: {res.reason}; send recover or reset"
+            self._set_state(OperatingState.FAULT, why)
+            return
+        _wait_at_rest(self.rig, 2.0)
+        m = drv.read_state()
+        rr = normal.reset(m, drv.drive_status(), time.monotonic())
+        if rr.ok:
+            q = np.asarray(m.q_rad, dtype=np.float64)[None, :]
+            pivot = float(op.plan.ctx.kin.pivot_error_mm(q)[0])
+            self._set_state(
+                OperatingState.ENABLED,
+                f"realigned (pivot error {pivot:.3f} mm); reset: enabled, holding position",
+            )
+        else:
+            self._set_state(OperatingState.FAULT, f"realigned, but reset refused: {rr.reason}")
 
     def _cmd(self, ok: bool, reason: str) -> api.CommandResponse:
         return api.CommandResponse(ok=ok, reason=reason, operating_state=self._state.value)
@@ -665,14 +798,15 @@ class SaroaService:
 
             mesh = cspace.map_boundary(stored.ctx.scene, stored.ctx.kin, 3000)
             rec.log_scene(stored.ctx.scene, mesh)
-            planner = stored.ctx.planner(stored.request.planner, stored.request.seed)
-            rm = planner.roadmap
-            rec.log_roadmap(
-                rm.nodes,
-                rm.edges,
-                space="joint" if stored.request.planner == "joint" else "position",
-            )
-            rec.log_plan(stored.result)
+            if stored.request is not None:  # a realignment has no roadmap and no path
+                planner = stored.ctx.planner(stored.request.planner, stored.request.seed)
+                rm = planner.roadmap
+                rec.log_roadmap(
+                    rm.nodes,
+                    rm.edges,
+                    space="joint" if stored.request.planner == "joint" else "position",
+                )
+                rec.log_plan(stored.result)
             t = stored.trajectory
             rec.log_trajectory(t.t_s, t.q_rad, t.qd_rad_s, t.qdd_rad_s2)
         except Exception as exc:  # recording is best effort
@@ -723,6 +857,7 @@ class SaroaService:
         self._journal(
             "operation_result",
             operation_id=op.operation_id,
+            kind=op.plan.kind,
             result=res.outcome.value,
             reason=res.reason,
             safety_event=trip,
@@ -745,6 +880,15 @@ class SaroaService:
             event_msg = _event_msg(op.shell.trips[-1])
             self._publish("safety", event_msg)
             self._journal("safety_event", event=trip)
+        # the state first, so that a client that sees the final update sees the state after it
+        if op.plan.kind == "realign":
+            self._end_realignment(op, res)
+        elif res.outcome is Outcome.STOPPED_BY_SAFETY:
+            self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
+        elif self._state is OperatingState.BUSY:
+            self._set_state(
+                OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
+            )
         self._put(
             f"{self.prefix}/operation/{op.operation_id}",
             api.OperationUpdate(
@@ -759,15 +903,12 @@ class SaroaService:
                     **summary,
                     **op.extremes,
                     "recording": str(op.recorder.path) if op.recorder else None,
+                    "kind": op.plan.kind,
+                    "operating_state": self._state.value,
+                    "operating_state_reason": self._state_reason,
                 },
             ),
         )
-        if res.outcome is Outcome.STOPPED_BY_SAFETY:
-            self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
-        elif self._state is OperatingState.BUSY:
-            self._set_state(
-                OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
-            )
 
     # ------------------------------------------------------------------ supervisor
     def _supervisor(self) -> None:

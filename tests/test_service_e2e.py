@@ -67,16 +67,18 @@ def own_service(tmp_path: Path) -> Iterator[tuple[SaroaService, SaroaClient]]:
     svc.stop("test done")
 
 
-def reset_or_pivot_refusal(c: SaroaClient) -> bool:
-    """After a quick stop each joint brakes on its own ramp (0x6085), so the wrist leaves
-    the pivot constraint: reset is then refused, naming the pivot error (recovery needs a
-    wrist realignment move, not yet built). Returns True when reset succeeded."""
+def reset_or_recover(c: SaroaClient) -> None:
+    """After a quick stop each joint brakes on its own ramp (0x6085), so the wrist may leave
+    the pivot constraint: reset is then refused, naming the pivot error, and ``recover``
+    realigns the arm and resets. Either way the arm ends ENABLED."""
     r = c.command("reset")
-    if r.ok:
-        return True
-    assert "pivot error" in r.reason, r.reason
-    assert c.state().operating_state == "FAULT"
-    return False
+    if not r.ok:
+        assert "pivot error" in r.reason, r.reason
+        assert c.state().operating_state == "FAULT"
+        resp, final = c.recover_and_wait()
+        assert resp.accepted, resp.reason
+        assert final is not None and final.result == "succeeded", final
+    assert c.state().operating_state == "ENABLED"
 
 
 @pytest.fixture()
@@ -216,8 +218,7 @@ def test_estop_quick_stops_and_latches_until_reset(own_service) -> None:  # type
     with pytest.raises(ServiceError) as faulted:
         client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
     assert faulted.value.error == "faulted"
-    if reset_or_pivot_refusal(client):
-        assert client.state().operating_state == "ENABLED"
+    reset_or_recover(client)
 
 
 def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: ignore[no-untyped-def]
@@ -250,8 +251,82 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
     with pytest.raises(ServiceError) as faulted:
         client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
     assert faulted.value.error == "faulted"
-    if reset_or_pivot_refusal(client):
-        assert client.state().operating_state == "ENABLED"
+    reset_or_recover(client)
+
+
+def _pivot_error_mm(svc: SaroaService) -> float:
+    assert svc.rig is not None and svc._shell is not None
+    q = np.asarray(svc.rig.driver.read_state().q_rad, dtype=np.float64)[None, :]
+    return float(svc._shell.kin.pivot_error_mm(q)[0])
+
+
+def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_service) -> None:  # type: ignore[no-untyped-def]
+    """q5 jams mid-motion: the monitor quick-stops (following or pivot error) and the arm
+    rests with the forceps axis off the port. Once the joint is free, ``recover`` realigns
+    it under the monitor and resets; the arm then plans and moves again."""
+    svc, client = own_service
+    assert svc.rig is not None and svc.rig.sim is not None
+    updates: list[api.OperationUpdate] = []
+    done = threading.Event()
+
+    def run() -> None:
+        client.execute_and_wait(api.ExecuteRequest(plan=goal(FAR)), on_progress=updates.append)
+        done.set()
+
+    t = threading.Thread(target=run)
+    t.start()
+    wait_for(lambda: any(u.progress > 0.1 for u in updates), 20.0)
+    svc.rig.sim.stick_joint(5)
+    assert done.wait(30)
+    assert updates[-1].result == "stopped_by_safety", updates[-1]
+    assert client.state().operating_state == "FAULT"
+    wait_for(lambda: at_rest(svc))
+    svc.rig.sim.stick_joint(5, stuck=False)
+    off_mm = _pivot_error_mm(svc)
+    assert off_mm > 0.5, off_mm  # the jammed wrist left the axis off the port
+    print(f"[recover] pivot error at rest after the jam: {off_mm:.2f} mm")
+    progress: list[api.OperationUpdate] = []
+    resp, final = client.recover_and_wait(on_progress=progress.append)
+    assert resp.accepted, resp.reason
+    assert "realignment" in resp.reason and resp.operation_id is not None
+    print(f"[recover] {resp.reason}")
+    assert final is not None and final.result == "succeeded", final
+    assert final.metrics is not None and final.metrics["kind"] == "realign"
+    assert final.metrics["operating_state"] == "ENABLED", final.metrics
+    snap = client.state()
+    assert snap.operating_state == "ENABLED" and not snap.fault_latched, snap
+    assert "realigned" in snap.reason
+    assert _pivot_error_mm(svc) < 0.2  # on the pivot again (encoder quantisation and lag)
+    # the journal has the realignment and its outcome
+    records = read_journal(svc.settings.journal_path).records
+    assert any(r["type"] == "realign" for r in records)
+    assert any(
+        r["type"] == "operation_result"
+        and r.get("kind") == "realign"
+        and r["result"] == "succeeded"
+        for r in records
+    )
+    # and the arm moves again
+    resp2, final2 = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0])))
+    assert resp2.accepted and final2 is not None and final2.result == "succeeded", final2
+    # an aligned arm needs no realignment
+    again = client.recover()
+    assert not again.accepted and "already aligned" in again.reason
+
+
+def test_recover_is_refused_while_busy_and_while_disabled(own_service) -> None:  # type: ignore[no-untyped-def]
+    _svc, client = own_service
+    resp = client.execute(api.ExecuteRequest(plan=goal(FAR)))
+    assert resp.accepted
+    with pytest.raises(ServiceError) as busy:
+        client.recover()
+    assert busy.value.error == "busy"
+    assert client.command("cancel").ok
+    wait_for(lambda: client.state().operating_state == "ENABLED", 20.0)
+    assert client.command("disable").ok
+    with pytest.raises(ServiceError) as off:
+        client.recover()
+    assert off.value.error == "faulted" and "enable" in off.value.message
 
 
 def test_bad_requests_get_structured_errors(client) -> None:  # type: ignore[no-untyped-def]
@@ -277,7 +352,9 @@ def test_bad_requests_get_structured_errors(client) -> None:  # type: ignore[no-
     max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(
-    key=st.sampled_from(["plan", "execute", "cancel", "enable", "reset", "state", "disable"]),
+    key=st.sampled_from(
+        ["plan", "execute", "recover", "cancel", "enable", "reset", "state", "disable"]
+    ),
     payload=st.one_of(
         st.binary(max_size=256),
         st.recursive(
@@ -322,6 +399,19 @@ def _serve(cfg: Path, log: Path) -> subprocess.Popen[bytes]:
     )
 
 
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
 def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "saroa.toml"
@@ -337,9 +427,13 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
             resp = c.execute(api.ExecuteRequest(plan=goal(FAR)))
             assert resp.accepted
             time.sleep(1.5)
+            children = _children(proc.pid)
+            assert children, "the planning process"
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
             wait_for(lambda: not c.alive(), 10)  # the liveliness token went with it
+            # the planning process does not outlive the service
+            wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in children), 10)
     finally:
         if proc.poll() is None:
             proc.kill()
