@@ -55,6 +55,8 @@ def realignment_limits(limits: SafetyLimits, pivot_error_start_mm: float) -> Saf
             **limits.model_dump(),
             "pivot_error_hard_mm": envelope,
             "pivot_error_warning_mm": envelope,
+            # (the envelope may pass the maximum by the slack: keep the limits consistent)
+            "realign_pivot_error_max_mm": max(limits.realign_pivot_error_max_mm, envelope),
         }
     )
 

@@ -112,8 +112,12 @@ def test_realignment_limits_widen_only_the_pivot() -> None:
     assert lim.pivot_error_hard_mm == pytest.approx(4.2 + LIMITS.realign_pivot_slack_mm)
     assert lim.pivot_error_warning_mm == lim.pivot_error_hard_mm
     same = {k: v for k, v in lim.model_dump().items() if not k.startswith("pivot_error")}
-    assert same == {k: v for k, v in LIMITS.model_dump().items() if not k.startswith("pivot")}
+    assert same == {k: v for k, v in LIMITS.model_dump().items() if not k.startswith("pivot_error")}
     assert realignment_limits(LIMITS, 0.5).pivot_error_hard_mm == LIMITS.pivot_error_hard_mm
+    top = LIMITS.realign_pivot_error_max_mm  # at the maximum the envelope passes it: still valid
+    assert (
+        realignment_limits(LIMITS, top).pivot_error_hard_mm == top + LIMITS.realign_pivot_slack_mm
+    )
     with pytest.raises(ValueError, match="re-dock"):
         realignment_limits(LIMITS, LIMITS.realign_pivot_error_max_mm + 0.1)
     with pytest.raises(ValueError, match="pivot_error_start_mm"):
