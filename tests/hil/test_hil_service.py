@@ -1,0 +1,152 @@
+"""Hardware-in-loop: the whole service over a real SocketCAN vcan0, as a test rig runs it.
+
+Three processes in one user-mode Linux boot: ``saroa sim-arm`` (five CiA 402 drives on
+vcan0), ``saroa serve`` with ``[bus] interface = "socketcan"`` (SYNC from the kernel's
+broadcast manager, zenoh on the guest's loopback with multicast scouting off), and a Python
+client (``service.client.SaroaClient``) that enables, resets, plans and executes a move,
+waits for the final result, and asks for the state. Then SIGTERM: the service stops in a
+controlled way and exits 0. The sim's own report says where the arm ended.
+
+UML cannot keep 250 Hz here, so the service runs at 50 Hz (as the streaming HIL tests do);
+a run that the service stops for timing (a late cycle, stale feedback) on UML xfails with
+the reason, any other outcome is judged.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from planning.kinematics import SaroaKinematics
+from planning.robot import load_robot
+from planning.scene import load_builtin_scene
+from tests.hil.uml import BoundRunner
+
+pytestmark = pytest.mark.hil
+
+RATE_HZ = 50
+PORT = 7461
+HOME_TIP_MM = (810.0, 0.0, -360.0)  # service.server.HOME_TIP_MM: where the arm rests
+GOAL_TIP_MM = (795.0, 20.0, -365.0)  # a short move near it
+SIM_READY = "sim arm: nodes"
+TIMING_CHECKS = ("control cycle", "feedback", "heartbeat lost", "did not reach OPERATION ENABLED")
+
+CONFIG = f"""
+listen = "tcp/127.0.0.1:{PORT}"
+rate_hz = {RATE_HZ}.0
+recordings_dir = "rec"
+journal_path = "journal.jsonl"
+record = false
+
+[bus]
+interface = "socketcan"
+channel = "vcan0"
+simulated_arm = false
+enable_timeout_s = 10.0
+"""
+
+CLIENT_PY = f"""
+import json, os, sys, time
+from service import api
+from service.client import SaroaClient, ServiceError
+
+out = {{}}
+t_end = time.monotonic() + 120
+while True:
+    try:
+        c = SaroaClient("tcp/127.0.0.1:{PORT}", timeout_s=120.0)
+        if c.alive():
+            break
+        c.close()
+    except Exception as exc:
+        out["connect_error"] = repr(exc)
+    if time.monotonic() > t_end:
+        print(json.dumps(out)); sys.exit(3)
+    time.sleep(1.0)
+out["state0"] = c.state().model_dump()
+out["enable"] = c.command("enable").model_dump()
+out["reset"] = c.command("reset").model_dump()
+req = api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm={GOAL_TIP_MM!r})))
+resp, final = c.execute_and_wait(req, timeout_s=120.0)
+out["execute"] = resp.model_dump()
+out["final"] = final.model_dump() if final else None
+out["state1"] = c.state().model_dump()
+c.close()
+print(json.dumps(out))
+"""
+
+SCRIPT = """
+wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell builtins only)
+    local i=0 line
+    while [ "$i" -lt $(($3 * 20)) ]; do
+        if [ -e "$1" ]; then
+            while IFS= read -r line; do [[ $line == *"$2"* ]] && return 0; done < "$1"
+        fi
+        hil_sleep 0.05
+        i=$((i + 1))
+    done
+    echo "wait_line: no '$2' in $1 after $3 s" >&2
+    return 1
+}
+# the simulated drives stand in for hardware with processors of their own: in the one-CPU
+# guest they get priority over the host's processes (the planner would starve them of SYNC)
+hil_bg sim nice -n -10 "$PY" -m service.cli sim-arm --interface socketcan \\
+    --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json"
+wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
+hil_bg serve "$PY" -m service.cli serve --config "$WORK/saroa.toml"
+hil_bg client "$PY" "$WORK/client.py"
+hil_wait client
+hil_kill serve TERM
+hil_wait serve
+cp "$WORK/journal.jsonl" "$OUT/journal.jsonl" 2>/dev/null || true
+hil_kill sim TERM
+hil_wait sim
+"""
+
+
+def _kin() -> SaroaKinematics:
+    scene = load_builtin_scene("bladder")
+    return SaroaKinematics(load_robot(), scene.setup)
+
+
+def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundRunner) -> None:
+    kin = _kin()
+    q0 = kin.ik_one(np.asarray(HOME_TIP_MM))
+    env = {"Q0": ",".join(repr(float(v)) for v in q0), "SIM_READY": SIM_READY}
+    files = {"saroa.toml": CONFIG, "client.py": CLIENT_PY}
+    result = uml.run(SCRIPT, env=env, files=files, timeout_s=240)
+    print(
+        f"[service] backend={result.backend} boot={result.boot_s:.2f}s "
+        f"script={result.script_s:.2f}s total={result.duration_s:.2f}s"
+    )
+    assert result.exit_code == 0, result.describe()
+    assert result.output("client.rc").strip() == "0", result.describe()
+    out: dict[str, Any] = json.loads(result.output("client.out"))
+    # it came up as a restarted service must: drives disabled, the monitor latched
+    assert out["state0"]["operating_state"] == "DISABLED" and out["state0"]["fault_latched"]
+    assert out["enable"]["ok"], out["enable"]
+    assert out["reset"]["ok"], out["reset"]
+    ex, final = out["execute"], out["final"]
+    if not ex["accepted"] or final is None or final["result"] != "succeeded":
+        reason = (final or {}).get("reason") or ex["reason"]
+        assert result.backend == "uml", reason
+        assert any(k in reason for k in TIMING_CHECKS), (ex, final)
+        pytest.xfail(f"user-mode Linux was too slow for {RATE_HZ} Hz here: {reason}")
+    assert final["metrics"]["max_pivot_error_mm"] < 1.0, final["metrics"]
+    assert out["state1"]["operating_state"] == "ENABLED", out["state1"]
+    # SIGTERM: a controlled stop, exit 0
+    assert result.output("serve.rc").strip() == "0", result.output("serve.err")[-2000:]
+    # the arm's own account: at the plan's goal, at rest
+    sim = result.json("sim.json")
+    goal_q = ex["plan"]["path"][-1]["joints_rad"]
+    np.testing.assert_allclose([n["position_rad"] for n in sim["nodes"]], goal_q, atol=0.01)
+    for n in sim["nodes"]:
+        assert n["velocity_rad_s"] == 0.0, n
+    # and the journal has the whole story
+    records = [json.loads(line) for line in result.output("journal.jsonl").splitlines()]
+    kinds = [r["type"] for r in records]
+    assert kinds[0] == "startup" and "operation_start" in kinds, kinds
+    assert any(r["type"] == "operation_result" and r["result"] == "succeeded" for r in records)
