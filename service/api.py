@@ -105,7 +105,8 @@ class ExecuteResponse(_Strict):
 
 
 class CommandRequest(_Strict):
-    """Body of ``cancel``, ``estop``, ``enable``, ``disable``, ``reset``, ``state``."""
+    """Body of ``cancel``, ``estop``, ``enable``, ``disable``, ``reset``, ``recover`` (which
+    answers with an :class:`ExecuteResponse`) and ``state``."""
 
     operation_id: Annotated[str, Field(max_length=64)] | None = None
 

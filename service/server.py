@@ -504,7 +504,9 @@ class SaroaService:
         if not m.ok:
             return api.ErrorReply(error="faulted", message=f"no valid feedback: {m.reason}")
         shell = self._shell
-        ctx = next(c for c in self._contexts.values() if c.scene is shell.scene)
+        ctx = next((c for c in self._contexts.values() if c.scene is shell.scene), None)
+        if ctx is None:
+            return api.ErrorReply(error="internal", message="no planning context for the monitor")
         q0 = np.asarray(m.q_rad, dtype=np.float64)
         plan = plan_realignment(
             q0,
