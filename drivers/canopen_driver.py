@@ -85,7 +85,10 @@ class CanopenConfig:
     host_heartbeat_consumer_ms: int = 250
     """Drives' consumer time for the host heartbeat, written to 0x1016:01."""
     feedback_timeout_s: float = 0.05
-    """Watchdog: TPDO1 older than this while enabled trips it (about 12 cycles at 250 Hz)."""
+    """Watchdog: TPDO1 older than this while enabled trips it (about 12 cycles at 250 Hz).
+    Not scaled with the period: it also bounds how far apart in time the five joints'
+    samples of one measured state can be, and the measured pivot error assumes one instant
+    (at 0.35 rad/s, 120 ms of skew between joints reads as several mm off the pivot)."""
     watchdog_quick_stop: bool = True
     """On a watchdog trip, command quick stop to every drive (else only report it)."""
     following_error_window_rad: float = 0.02

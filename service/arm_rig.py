@@ -140,9 +140,6 @@ def open_rig(
     # CPython hands the GIL over every 5 ms by default; the SYNC cycle, the receive thread and
     # the simulated drives share one interpreter, so ask for 0.5 ms hand-overs.
     sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
-    # the driver's feedback watchdog: 50 ms is 12 cycles at 250 Hz but 2.5 at 50 Hz; keep at
-    # least the 6 cycles the monitor's feedback-age limit allows (safety_shell.timing_limits)
-    config.setdefault("feedback_timeout_s", max(0.05, 6.0 / rate_hz))
     cfg = CanopenConfig(
         node_ids=node_ids,
         sync_period_s=1.0 / rate_hz,
