@@ -29,6 +29,12 @@ All figures come from this run on this machine; compare rows of the same run.
    "per-cycle min of the replays" take each cycle's fastest replay: what the cycle's data
    costs (e.g. the exact ellipsoid distances near an organ), with most preemption by other
    processes filtered out; a p99 there is the checks', not the machine's.
+3. **Realignment** (printed last). ``--knocks`` configurations per scene, each joint up to
+   0.01 rad off the default start (as a quick stop leaves the arm): the starting pivot
+   error, how many ``planning.realign.plan_realignment`` moves pass
+   ``safety.realign.preflight_realignment`` (and how many keep the tip), the tip's largest
+   shift, the move's duration, and the cost of planning and preflight (peer: a normal
+   preflight of the same move).
 2. **Preflight.** ``safety.checks.preflight`` on the timed trajectories of each scene's
    default path and of random pairs (250 Hz; the default path also at 1 kHz): ms per call
    and us per sample, with one vectorised ``SaroaKinematics.forward5`` over the same samples
@@ -503,15 +509,74 @@ def preflight_section(pairs: int, repeat: int) -> None:
             )
 
 
+def realign_section(knocks: int) -> None:
+    """Realignment after a quick stop: random knocks off the pivot, planned and preflighted."""
+    from planning.realign import plan_realignment
+    from safety.realign import preflight_realignment
+
+    print(
+        f"== realignment ({knocks} knocks per scene: each joint off by up to 0.01 rad at "
+        "rest, as a quick stop leaves it; peer: one normal preflight of the same move)"
+    )
+    print(
+        f"    {'scene':16s} {'e0 mm p50/max':>14s} {'ok':>5s} {'keep_tip':>8s} "
+        f"{'tip shift mm p50/p95':>21s} {'s p50':>6s} {'plan ms':>8s} {'preflight ms':>12s} "
+        f"{'peer ms':>8s}"
+    )
+    for name in BUILTIN_SCENES:
+        ctx = PlanningContext.open(name)
+        limits = timing_limits(1.0 / RATE_HZ, TIP_SPEED_MM_S)
+        q_home = ctx.kin.ik_one(np.asarray(ctx.scene.export()["default_start_mm"]))
+        rng = np.random.default_rng(5)
+        e0s, shifts, durs, t_plan, t_pre, t_peer = [], [], [], [], [], []
+        ok = keep = 0
+        refused: dict[str, int] = {}
+        for _ in range(knocks):
+            q0 = q_home + rng.uniform(-0.01, 0.01, 5)
+            e0s.append(float(ctx.kin.pivot_error_mm(q0[None])[0]))
+            t0 = time.perf_counter()
+            plan = plan_realignment(q0, ctx.kin, ctx.robot, control_period_s=1.0 / RATE_HZ)
+            t_plan.append(time.perf_counter() - t0)
+            if not plan.ok or plan.trajectory is None:
+                refused[plan.status.value] = refused.get(plan.status.value, 0) + 1
+                continue
+            tr = plan.trajectory
+            t0 = time.perf_counter()
+            rep, _ = preflight_realignment(tr, ctx.kin, ctx.scene, limits, q0, 0.0)
+            t_pre.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            preflight(tr, ctx.kin, ctx.scene, limits, q0, 0.0)
+            t_peer.append(time.perf_counter() - t0)
+            if not rep.ok:
+                why = rep.reason.split(":")[0][:40]
+                refused[why] = refused.get(why, 0) + 1
+                continue
+            ok += 1
+            keep += plan.strategy == "keep_tip"
+            shifts.append(plan.tip_shift_max_mm)
+            durs.append(tr.duration_s)
+        sh = np.asarray(shifts) if shifts else np.full(1, np.nan)
+        print(
+            f"    {name:16s} {np.median(e0s):6.2f}/{np.max(e0s):<7.2f} {ok:5d} {keep:8d} "
+            f"{np.median(sh):10.2f}/{np.percentile(sh, 95):<10.2f} "
+            f"{np.median(durs) if durs else float('nan'):6.2f} {np.median(t_plan) * 1e3:8.1f} "
+            f"{np.median(t_pre) * 1e3:12.2f} {np.median(t_peer) * 1e3:8.2f}"
+        )
+        for why, n in sorted(refused.items(), key=lambda kv: -kv[1]):
+            print(f"      refused {n}: {why}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3, help="replays of the recorded cycles")
     ap.add_argument("--pairs", type=int, default=5, help="random pairs per scene (preflight)")
     ap.add_argument("--preflight-repeat", type=int, default=7)
+    ap.add_argument("--knocks", type=int, default=100, help="realignment cases per scene")
     args = ap.parse_args()
     timing.preload()
     per_cycle_section(args.repeat)
     preflight_section(args.pairs, args.preflight_repeat)
+    realign_section(args.knocks)
 
 
 if __name__ == "__main__":

@@ -660,7 +660,11 @@ class OperationRecorder:
                 self._fail("flush", exc)
 
     def close(self) -> None:
-        """Flush and finish the file (its footer is written); idempotent."""
+        """Flush and finish the file (its footer is written); idempotent.
+
+        The recorder keeps its (disconnected) stream until it is itself dropped: dropping a
+        ``RecordingStream`` runs rerun's native teardown with the GIL held (seen at 25-45 ms
+        in the service), so an owner with a real-time thread chooses when that happens."""
         with self._lock:
             if self._closed:
                 return

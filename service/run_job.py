@@ -264,19 +264,20 @@ def execute_on_rig(
 
 
 @contextlib.contextmanager
-def gc_frozen() -> Iterator[None]:
+def gc_frozen(*, thaw: bool = True) -> Iterator[None]:
     """Freeze the heap for the motion: a full collection of a large heap holds the GIL, and
     so pauses the SYNC cycle, for tens of milliseconds. Frozen objects are never scanned,
     so the collections that still run during the motion only see new objects. (No
     ``gc.collect()`` here: that full collection is exactly the pause to avoid.)
 
-    If something was frozen already (the service freezes its start-up heap), the heap stays
-    frozen afterwards: ``gc.unfreeze()`` would thaw that too, and the next full collection,
-    whenever it came (between motions, with the simulated drives in this interpreter),
-    would scan all of it (seen: 100-230 ms for a 250 k-object heap). Objects frozen that way
-    are still freed by reference counting; only reference cycles among them wait.
+    ``thaw=False`` (the service, which froze its start-up heap) leaves the heap frozen
+    afterwards: ``gc.unfreeze()`` would thaw the start-up heap too, and the next full
+    collection, whenever it came (between motions, with the simulated drives in this
+    interpreter), would scan all of it (seen: 100-230 ms for a 250 k-object heap). Objects
+    frozen that way are still freed by reference counting; only reference cycles among them
+    wait. (Not ``gc.get_freeze_count()`` to decide: it walks the whole frozen list, 25-45 ms
+    with the GIL held on such a heap.)
     """
-    thaw = gc.get_freeze_count() == 0
     gc.freeze()
     try:
         yield

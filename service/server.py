@@ -13,6 +13,7 @@ the service.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import enum
 import gc
@@ -61,6 +62,9 @@ LOG = logging.getLogger("saroa.service")
 # scene's default start, reachable within all limits); a real arm reports its own.
 HOME_TIP_MM = (810.0, 0.0, -360.0)
 
+
+CLOSED_RECORDERS_MAX = 4096
+"""Closed recordings kept alive while the drives are enabled (a few kB each)."""
 
 QUERYABLES = (
     "plan",
@@ -135,6 +139,11 @@ class SaroaService:
         self.prefix = settings.key_prefix.rstrip("/")
         self._contexts: dict[str, PlanningContext] = {}
         self._plans: OrderedDict[str, StoredPlan] = OrderedDict()
+        # finished operations' recorders, kept until the drives are disabled (see
+        # OperationRecorder.close); at most CLOSED_RECORDERS_MAX, then the oldest is dropped
+        self._closed_recorders: collections.deque[OperationRecorder] = collections.deque(
+            maxlen=CLOSED_RECORDERS_MAX
+        )
         self._queue: queue.Queue[_Work | None] = queue.Queue(maxsize=16)
         self._lock = threading.RLock()
         self._state = OperatingState.DISABLED
@@ -236,6 +245,7 @@ class SaroaService:
             except Exception as exc:
                 self.errors.append(f"disable: {exc!r}")
             self.rig.close()
+        self._closed_recorders.clear()
         if self.session is not None:
             self.session.close()  # type: ignore[no-untyped-call]
         if self.worker is not None:
@@ -446,6 +456,7 @@ class SaroaService:
         if kind == "disable":
             res = drv.disable()
             self._set_state(OperatingState.DISABLED, "drives disabled")
+            self._closed_recorders.clear()  # nothing moves now: a pause is harmless
             return self._cmd(res.ok, res.reason)
         if kind == "reset":
             return self._reset()
@@ -781,7 +792,7 @@ class SaroaService:
                 operation_id=op_id, phase="accepted", progress=0.0, t_s=time.monotonic()
             ),
         )
-        self._freeze: Any = gc_frozen()
+        self._freeze: Any = gc_frozen(thaw=False)  # the start-up heap stays frozen
         self._freeze.__enter__()
         execution.start()
         return api.ExecuteResponse(
@@ -801,11 +812,10 @@ class SaroaService:
             mesh = cspace.map_boundary(stored.ctx.scene, stored.ctx.kin, 3000)
             rec.log_scene(stored.ctx.scene, mesh)
             if stored.request is not None:  # a realignment has no roadmap and no path
-                planner = stored.ctx.planner(stored.request.planner, stored.request.seed)
-                rm = planner.roadmap
+                # the planning process's roadmap (building one here would hold the GIL)
                 rec.log_roadmap(
-                    rm.nodes,
-                    rm.edges,
+                    stored.roadmap_nodes,
+                    stored.roadmap_edges,
                     space="joint" if stored.request.planner == "joint" else "position",
                 )
                 rec.log_plan(stored.result)
@@ -877,6 +887,8 @@ class SaroaService:
                 op.recorder.close()
             except Exception as exc:
                 self.errors.append(f"recording close: {exc!r}")
+            # dropped only while the drives are disabled (see OperationRecorder.close)
+            self._closed_recorders.append(op.recorder)
         event_msg = None
         if trip is not None and op.shell.trips:
             event_msg = _event_msg(op.shell.trips[-1])

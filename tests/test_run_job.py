@@ -8,7 +8,7 @@ import gc
 from service.run_job import gc_frozen
 
 
-def test_gc_frozen_freezes_for_the_motion_and_thaws_only_its_own() -> None:
+def test_gc_frozen_freezes_for_the_motion_and_can_leave_the_heap_frozen() -> None:
     was = gc.get_freeze_count()
     gc.unfreeze()
     try:
@@ -18,7 +18,7 @@ def test_gc_frozen_freezes_for_the_motion_and_thaws_only_its_own() -> None:
         assert gc.get_freeze_count() == 0  # nothing was frozen before: thawed
         gc.freeze()  # as the service does at start-up
         before = gc.get_freeze_count()
-        with gc_frozen():
+        with gc_frozen(thaw=False):
             more = [[i] for i in range(1000)]
             assert gc.get_freeze_count() >= before
         assert gc.get_freeze_count() >= before  # the start-up freeze survives the motion

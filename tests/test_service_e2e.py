@@ -87,8 +87,7 @@ def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
     c = SaroaClient(endpoint, timeout_s=60.0)
     r = c.command("enable")
     assert r.ok, r.reason
-    r = c.command("reset")
-    assert r.ok, r.reason
+    reset_or_recover(c)  # an earlier test may have left the arm quick-stopped off the pivot
     yield c
     c.close()
 
