@@ -591,7 +591,9 @@ def _drive_checks(
             )
             out.add(Check.FOLLOWING_ERROR, HARD, 1.0, 0.0, "flag", why, joint=jt, node_id=nid)
         if n.emcy_active:
-            why = f"node {nid} EMCY active {_at(now)}"
+            mine = [r for r in drive.emcy if int(r.node_id) == nid]
+            code = f" (last 0x{int(mine[-1].error_code):04X})" if mine else ""
+            why = f"node {nid} EMCY active{code} {_at(now)}"
             out.add(Check.EMCY, HARD, 1.0, 0.0, "flag", why, joint=jt, node_id=nid)
         state = _name(n.cia402_state)
         if n.fault:

@@ -290,6 +290,12 @@ MEASURED_CASES: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
         {"check": Check.EMCY, "severity": HARD, "node_id": 4, "joint": 3},
     ),
     (
+        "EMCY active, with its code",
+        {"drive": drive_status(nodes=_nodes(3, emcy_active=True), emcy=(EMCY,))},
+        {"check": Check.EMCY, "severity": HARD, "node_id": 4, "joint": 3,
+         "reason": "node 4 EMCY active (last 0x8611)"},
+    ),
+    (
         "new EMCY record",
         {"drive": drive_status(emcy=(EMCY,)), "prev": drive_status()},
         {"check": Check.EMCY, "severity": HARD, "node_id": 4, "value": float(0x8611),

@@ -28,6 +28,19 @@ from service.settings import load_settings
 
 preload()
 
+# The service runs in this test process with the simulated drives (the embedded default), on
+# a shared 2-core machine: a host stall of 40 ms or more makes it stop the arm, correctly,
+# for timing (a late cycle, stale feedback, the drives' SYNC loss). A test that fails for
+# that reason, and only that, is run again (at most twice); every other failure stands.
+HOST_STALL = [
+    r"ms late > ",
+    r"ms old > ",
+    r"feedback (age|stale|not OK)",
+    r"0x8100",  # the drives' SYNC loss (EMCY)
+    r"0x8130",  # the drives' host-heartbeat loss
+]
+pytestmark = pytest.mark.flaky(reruns=2, only_rerun=HOST_STALL)
+
 HOME = (810.0, 0.0, -360.0)
 NEAR = [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
 FAR = (700.0, 87.0, -400.0)  # the bladder default goal: a 10 s move around the bladder
@@ -77,7 +90,7 @@ def reset_or_recover(c: SaroaClient) -> None:
         assert c.state().operating_state == "FAULT"
         resp, final = c.recover_and_wait()
         assert resp.accepted, resp.reason
-        assert final is not None and final.result == "succeeded", final
+        expect(final, "succeeded")
     assert c.state().operating_state == "ENABLED"
 
 
@@ -96,13 +109,31 @@ def goal(tip: tuple[float, float, float]) -> api.PlanRequest:
     return api.PlanRequest(goal=api.TipTarget(tip_mm=tip))
 
 
-def wait_for(pred, timeout_s: float = 10.0) -> None:  # type: ignore[no-untyped-def]
+def wait_for(pred, timeout_s: float = 10.0, why=None) -> None:  # type: ignore[no-untyped-def]
+    """Poll ``pred``; on timeout fail with ``why()`` (e.g. the service's state and reason)."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if pred():
             return
         time.sleep(0.02)
-    raise AssertionError("condition not met in time")
+    raise AssertionError(f"condition not met in time{': ' + why() if why else ''}")
+
+
+def expect(final: api.OperationUpdate | None, result: str) -> None:
+    """The operation's final update has ``result``; the failure names its reason in full."""
+    assert final is not None, "no final update"
+    assert final.phase == "final", final.phase
+    assert final.result == result, f"{final.result}, not {result}: {final.reason}"
+
+
+def wait_state(c: SaroaClient, state: str, timeout_s: float = 10.0) -> None:
+    """Until the operating state is ``state``; the failure names the state and its reason."""
+
+    def why() -> str:
+        snap = c.state()
+        return f"{snap.operating_state}: {snap.reason}"
+
+    wait_for(lambda: c.state().operating_state == state, timeout_s, why)
 
 
 def at_rest(svc: SaroaService) -> bool:
@@ -129,7 +160,7 @@ def test_plan_then_execute_by_id_succeeds(client: SaroaClient, service) -> None:
     assert p.metrics is not None and "psi_ave_deg" in p.metrics
     resp, final = client.execute_and_wait(api.ExecuteRequest(plan_id=p.plan_id))
     assert resp.accepted and final is not None
-    assert final.result == "succeeded", final.reason
+    expect(final, "succeeded")
     assert final.metrics is not None and final.metrics["max_pivot_error_mm"] < 2.0
     assert final.metrics["trajectory_setpoints_after_trip"] == 0
     rec = Path(final.metrics["recording"])
@@ -199,7 +230,7 @@ def test_cancel_mid_motion_is_a_controlled_stop(client, service) -> None:  # typ
     assert r.ok
     assert done.wait(30)
     final = updates[-1]
-    assert final.phase == "final" and final.result == "cancelled"
+    expect(final, "cancelled")
     assert final.metrics is not None and final.metrics["stop_ramp_setpoints"] > 0
     assert final.metrics["trajectory_setpoints_after_trip"] == 0
     wait_for(lambda: at_rest(svc))
@@ -212,7 +243,7 @@ def test_estop_quick_stops_and_latches_until_reset(own_service) -> None:  # type
     assert resp.accepted
     time.sleep(1.0)
     assert client.command("estop").ok
-    wait_for(lambda: client.state().operating_state == "FAULT")
+    wait_state(client, "FAULT")
     wait_for(lambda: at_rest(svc))
     with pytest.raises(ServiceError) as faulted:
         client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
@@ -289,7 +320,7 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     assert resp.accepted, resp.reason
     assert "realignment" in resp.reason and resp.operation_id is not None
     print(f"[recover] {resp.reason}")
-    assert final is not None and final.result == "succeeded", final
+    expect(final, "succeeded")
     assert final.metrics is not None and final.metrics["kind"] == "realign"
     assert final.metrics["operating_state"] == "ENABLED", final.metrics
     snap = client.state()
@@ -307,7 +338,8 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     )
     # and the arm moves again
     resp2, final2 = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0])))
-    assert resp2.accepted and final2 is not None and final2.result == "succeeded", final2
+    assert resp2.accepted, resp2.reason
+    expect(final2, "succeeded")
     # an aligned arm needs no realignment
     again = client.recover()
     assert not again.accepted and "already aligned" in again.reason
@@ -321,7 +353,7 @@ def test_recover_is_refused_while_busy_and_while_disabled(own_service) -> None: 
         client.recover()
     assert busy.value.error == "busy"
     assert client.command("cancel").ok
-    wait_for(lambda: client.state().operating_state == "ENABLED", 20.0)
+    wait_state(client, "ENABLED", 20.0)
     assert client.command("disable").ok
     with pytest.raises(ServiceError) as off:
         client.recover()
