@@ -233,12 +233,18 @@ class SafetyShell:
 
         return ramp
 
-    def first_trip_json(self) -> dict[str, Any] | None:
-        """The first trip of the latest execution (not the startup latch), as JSON."""
-        for e in self.trips:
+    def first_trip(self, since: int = 0) -> SafetyEvent | None:
+        """The first trip at or after index ``since`` of :attr:`trips` (the length of
+        ``trips`` when an execution started), not the startup latch; None if none."""
+        for e in self.trips[since:]:
             if e.check.value != "startup":
-                return e.to_json()
+                return e
         return None
+
+    def first_trip_json(self, since: int = 0) -> dict[str, Any] | None:
+        """:meth:`first_trip` as JSON."""
+        e = self.first_trip(since)
+        return e.to_json() if e is not None else None
 
     def allowed_after_trip_counts(
         self, config: CanopenConfig, result: ExecutionResult

@@ -117,6 +117,8 @@ class Operation:
     started_s: float
     last_progress_s: float = 0.0
     result: ExecutionResult | None = None
+    trips_from: int = 0
+    """``len(shell.trips)`` when it started: its own trips come after."""
     extremes: dict[str, float] = field(
         default_factory=lambda: {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
     )
@@ -576,7 +578,6 @@ class SaroaService:
         assert self.rig is not None
         drv = self.rig.driver
         normal = self._make_shell(op.plan.ctx)
-        normal.trips.extend(e for e in op.shell.trips if e.check.value != "startup")
         self._shell = normal
         if res.outcome is not Outcome.SUCCEEDED:
             why = f"realignment {res.outcome.value}: {res.reason}; send recover or reset"
@@ -776,7 +777,14 @@ class SaroaService:
             on_cycle=self._cycle_logger(recorder, ctx.kin, ctx.scene, extremes),
         )
         op = Operation(
-            op_id, stored, execution, shell, recorder, time.monotonic(), extremes=extremes
+            op_id,
+            stored,
+            execution,
+            shell,
+            recorder,
+            time.monotonic(),
+            trips_from=len(shell.trips),
+            extremes=extremes,
         )
         self._operation = op
         self._set_state(OperatingState.BUSY, f"executing {op_id}")
@@ -864,7 +872,8 @@ class SaroaService:
         if freeze is not None:
             freeze.__exit__(None, None, None)
             self._freeze = None
-        trip = op.shell.first_trip_json()
+        first = op.shell.first_trip(op.trips_from)  # this operation's, not an earlier one's
+        trip = first.to_json() if first is not None else None
         summary = res.summary(op.plan.trajectory.q_rad)
         self._journal(
             "operation_result",
@@ -890,8 +899,8 @@ class SaroaService:
             # dropped only while the drives are disabled (see OperationRecorder.close)
             self._closed_recorders.append(op.recorder)
         event_msg = None
-        if trip is not None and op.shell.trips:
-            event_msg = _event_msg(op.shell.trips[-1])
+        if first is not None:
+            event_msg = _event_msg(first)
             self._publish("safety", event_msg)
             self._journal("safety_event", event=trip)
         # the state first, so that a client that sees the final update sees the state after it

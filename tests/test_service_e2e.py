@@ -282,6 +282,11 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
         client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
     assert faulted.value.error == "faulted"
     reset_or_recover(client)
+    # the next operation reports its own outcome, not the earlier trip
+    resp2, final2 = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0])))
+    assert resp2.accepted, resp2.reason
+    expect(final2, "succeeded")
+    assert final2 is not None and final2.safety_event is None, final2.safety_event
 
 
 def _pivot_error_mm(svc: SaroaService) -> float:
