@@ -30,7 +30,7 @@ All figures come from this run on this machine; compare rows of the same run.
    costs (e.g. the exact ellipsoid distances near an organ), with most preemption by other
    processes filtered out; a p99 there is the checks', not the machine's.
 3. **Realignment** (printed last). ``--knocks`` configurations per scene, each joint up to
-   0.01 rad off the default start (as a quick stop leaves the arm): the starting pivot
+   0.005 or 0.01 rad off the default start (as a quick stop leaves the arm): the starting pivot
    error, how many ``planning.realign.plan_realignment`` moves pass
    ``safety.realign.preflight_realignment`` (and how many keep the tip), the tip's largest
    shift, the move's duration, and the cost of planning and preflight (peer: a normal
@@ -511,19 +511,22 @@ def preflight_section(pairs: int, repeat: int) -> None:
 
 def realign_section(knocks: int) -> None:
     """Realignment after a quick stop: random knocks off the pivot, planned and preflighted."""
+    import re
+
     from planning.realign import plan_realignment
     from safety.realign import preflight_realignment
 
     print(
-        f"== realignment ({knocks} knocks per scene: each joint off by up to 0.01 rad at "
-        "rest, as a quick stop leaves it; peer: one normal preflight of the same move)"
+        f"== realignment ({knocks} knocks per scene and size: each joint off by up to the "
+        "size at rest, as a quick stop leaves it (the e2e jam and estop leave 4-5 mm); "
+        "peer: one normal preflight of the same move)"
     )
     print(
-        f"    {'scene':16s} {'e0 mm p50/max':>14s} {'ok':>5s} {'keep_tip':>8s} "
+        f"    {'scene, knock':28s} {'e0 mm p50/max':>14s} {'ok':>5s} {'keep_tip':>8s} "
         f"{'tip shift mm p50/p95':>21s} {'s p50':>6s} {'plan ms':>8s} {'preflight ms':>12s} "
         f"{'peer ms':>8s}"
     )
-    for name in BUILTIN_SCENES:
+    for name, size in [(n, k) for n in BUILTIN_SCENES for k in (0.005, 0.01)]:
         ctx = PlanningContext.open(name)
         limits = timing_limits(1.0 / RATE_HZ, TIP_SPEED_MM_S)
         q_home = ctx.kin.ik_one(np.asarray(ctx.scene.export()["default_start_mm"]))
@@ -532,7 +535,7 @@ def realign_section(knocks: int) -> None:
         ok = keep = 0
         refused: dict[str, int] = {}
         for _ in range(knocks):
-            q0 = q_home + rng.uniform(-0.01, 0.01, 5)
+            q0 = q_home + rng.uniform(-size, size, 5)
             e0s.append(float(ctx.kin.pivot_error_mm(q0[None])[0]))
             t0 = time.perf_counter()
             plan = plan_realignment(q0, ctx.kin, ctx.robot, control_period_s=1.0 / RATE_HZ)
@@ -548,7 +551,7 @@ def realign_section(knocks: int) -> None:
             preflight(tr, ctx.kin, ctx.scene, limits, q0, 0.0)
             t_peer.append(time.perf_counter() - t0)
             if not rep.ok:
-                why = rep.reason.split(":")[0][:40]
+                why = re.sub(r"\d+\.\d+", "#", rep.reason.split(" at t=")[0])
                 refused[why] = refused.get(why, 0) + 1
                 continue
             ok += 1
@@ -556,8 +559,9 @@ def realign_section(knocks: int) -> None:
             shifts.append(plan.tip_shift_max_mm)
             durs.append(tr.duration_s)
         sh = np.asarray(shifts) if shifts else np.full(1, np.nan)
+        label = f"{name}, {size:g} rad"
         print(
-            f"    {name:16s} {np.median(e0s):6.2f}/{np.max(e0s):<7.2f} {ok:5d} {keep:8d} "
+            f"    {label:28s} {np.median(e0s):6.2f}/{np.max(e0s):<7.2f} {ok:5d} {keep:8d} "
             f"{np.median(sh):10.2f}/{np.percentile(sh, 95):<10.2f} "
             f"{np.median(durs) if durs else float('nan'):6.2f} {np.median(t_plan) * 1e3:8.1f} "
             f"{np.median(t_pre) * 1e3:12.2f} {np.median(t_peer) * 1e3:8.2f}"
