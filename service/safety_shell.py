@@ -91,6 +91,7 @@ class SafetyShell:
         self._last_measured_q: FloatArray | None = None
         self._prev_sp_qd: FloatArray | None = None
         self._lock = threading.RLock()
+        self._motion = False
 
     @classmethod
     def for_context(
@@ -135,6 +136,29 @@ class SafetyShell:
             self.streaming = False
             self.on_feedback(measured, drive, None, t, 0.0)
             return self.monitor.reset(t)
+
+    def begin_motion(self) -> None:
+        """From now on the streaming loop owns the monitor: :meth:`watch_idle` steps nothing
+        (the loop reads its cycle's time before it takes the lock, so an idle step in between
+        would put the monitor's clock ahead of it: a CLOCK trip)."""
+        with self._lock:
+            self._motion = True
+
+    def end_motion(self) -> None:
+        """The streaming loop is done with the monitor; :meth:`watch_idle` steps again."""
+        with self._lock:
+            self._motion = False
+
+    def watch_idle(
+        self, measured: MeasuredState, drive: DriveStatus, clock: Callable[[], float]
+    ) -> GuardDecision | None:
+        """One step while nothing moves (the service's supervisor: EMCY, heartbeat, drift
+        while holding). ``clock()`` (s) is read under the shell's lock, so steps from several
+        threads reach the monitor in time order. None, and no step, during a motion."""
+        with self._lock:
+            if self._motion:
+                return None
+            return self._on_feedback(measured, drive, None, clock(), 0.0)
 
     # ------------------------------------------------------------------ CycleGuard
     def on_feedback(

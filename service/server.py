@@ -802,7 +802,12 @@ class SaroaService:
         )
         self._freeze: Any = gc_frozen(thaw=False)  # the start-up heap stays frozen
         self._freeze.__enter__()
-        execution.start()
+        shell.begin_motion()
+        try:
+            execution.start()
+        except BaseException:
+            shell.end_motion()
+            raise
         return api.ExecuteResponse(
             accepted=True,
             operation_id=op_id,
@@ -868,6 +873,7 @@ class SaroaService:
         if res is None:
             return
         op.result = res
+        op.shell.end_motion()
         freeze = getattr(self, "_freeze", None)
         if freeze is not None:
             freeze.__exit__(None, None, None)
@@ -979,8 +985,12 @@ class SaroaService:
                     ),
                 )
         elif self._state in (OperatingState.ENABLED, OperatingState.FAULT):
-            # idle: the monitor still watches the arm (EMCY, heartbeat, drift while holding)
-            dec = self._shell.on_feedback(m, self.rig.driver.drive_status(), None, now, 0.0)
+            # idle: the monitor still watches the arm (EMCY, heartbeat, drift while holding);
+            # its time is read under the monitor's lock (a reset in the worker may have
+            # stepped it since `now`), and a motion that has begun owns it
+            dec = self._shell.watch_idle(m, self.rig.driver.drive_status(), time.monotonic)
+            if dec is None:
+                return
             if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
                 self.rig.driver.quick_stop()
                 self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")

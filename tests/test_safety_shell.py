@@ -1,0 +1,52 @@
+"""The safety shell's idle watch: steps from the service's threads reach the monitor in time
+order, and a motion owns the monitor while it runs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safety.monitor import MonitorState
+from service.safety_shell import SafetyShell, timing_limits
+from tests.test_safety_common import drive_status, measured, world
+
+
+def _shell_at(t_s: float) -> tuple[SafetyShell, np.ndarray]:
+    scene, kin = world("bladder")
+    q = np.asarray(kin.ik_one(np.asarray(scene.spec.default_start_mm)))
+    shell = SafetyShell(kin, scene, timing_limits(0.004, 20.0), t_s=t_s)
+    assert shell.reset(measured(q), drive_status(), t_s).ok
+    return shell, q
+
+
+def test_an_idle_step_whose_time_was_read_before_a_reset_would_trip_the_clock() -> None:
+    """The race seen over vcan0: the supervisor read the time, a reset in the worker stepped
+    the monitor later, then the supervisor stepped with its older time."""
+    shell, q = _shell_at(10.0)
+    dec = shell.on_feedback(measured(q), drive_status(), None, 9.99, 0.0)
+    assert shell.monitor.state is MonitorState.QUICK_STOPPED
+    assert "monitor time went backwards" in dec.reason
+
+
+def test_watch_idle_reads_the_time_under_the_lock_so_it_cannot_go_backwards() -> None:
+    shell, q = _shell_at(10.0)
+    times = iter([10.004, 10.008])
+    for _ in range(2):
+        dec = shell.watch_idle(measured(q), drive_status(), lambda: next(times))
+        assert dec is not None and not dec.events, dec.events
+    assert shell.monitor.state is MonitorState.NORMAL and shell.monitor.last_t_s == 10.008
+
+
+def test_a_motion_owns_the_monitor_until_it_ends() -> None:
+    shell, q = _shell_at(10.0)
+    shell.begin_motion()
+    calls: list[float] = []
+
+    def clock() -> float:
+        calls.append(1.0)
+        return 10.1
+
+    assert shell.watch_idle(measured(q), drive_status(), clock) is None
+    assert calls == [] and shell.monitor.last_t_s == 10.0  # not even the clock was read
+    shell.end_motion()
+    dec = shell.watch_idle(measured(q), drive_status(), clock)
+    assert dec is not None and shell.monitor.last_t_s == 10.1
