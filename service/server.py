@@ -191,6 +191,7 @@ class SaroaService:
             bitrate_bps=s.bus.bitrate,
             max_bus_load=s.bus.max_bus_load,
             sniff=False,
+            feedback_timeout_s=s.bus.feedback_timeout_s,
         )
         self.rig.driver.start()
         gc.freeze()  # start-up objects never need scanning; see run_job.gc_frozen

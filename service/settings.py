@@ -38,6 +38,15 @@ class BusSettings(BaseModel):
     bitrate: int = Field(1_000_000, gt=0, description="bit/s, for the bus-load check")
     max_bus_load: float = Field(0.7, gt=0.0, le=1.0, description="refuse rates above this")
     enable_timeout_s: float = Field(2.0, gt=0.0, description="CiA 402 start-up timeout")
+    feedback_timeout_s: float = Field(
+        0.05,
+        gt=0.0,
+        le=0.5,
+        description="the driver's feedback watchdog, s: a drive's TPDO older than this while "
+        "enabled quick-stops the arm. It also bounds how far apart the five joints' samples "
+        "of one measured state can be, which the measured pivot check assumes is small; "
+        "raise it only for a slow test guest (the user-mode Linux rig uses 0.15 s at 50 Hz)",
+    )
 
 
 class ServiceSettings(BaseSettings):

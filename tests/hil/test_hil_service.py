@@ -7,7 +7,9 @@ client (``service.client.SaroaClient``) that enables, resets, plans and executes
 waits for the final result, and asks for the state. Then SIGTERM: the service stops in a
 controlled way and exits 0. The sim's own report says where the arm ended.
 
-UML cannot keep 250 Hz here, so the service runs at 50 Hz (as the streaming HIL tests do);
+UML cannot keep 250 Hz here, so the service runs at 50 Hz (as the streaming HIL tests do),
+with the driver's feedback watchdog at 0.15 s (``[bus] feedback_timeout_s``; 50 ms is 2.5
+cycles there, and the guest's scheduler alone misses that while the planner runs);
 a run that the service stops for timing (a late cycle, stale feedback) on UML xfails with
 the reason, any other outcome is judged.
 """
@@ -15,6 +17,7 @@ the reason, any other outcome is judged.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 import numpy as np
@@ -32,7 +35,12 @@ PORT = 7461
 HOME_TIP_MM = (810.0, 0.0, -360.0)  # service.server.HOME_TIP_MM: where the arm rests
 GOAL_TIP_MM = (795.0, 20.0, -365.0)  # a short move near it
 SIM_READY = "sim arm: nodes"
-TIMING_CHECKS = ("control cycle", "feedback", "heartbeat lost", "did not reach OPERATION ENABLED")
+# exactly the stops this slow guest causes: the driver's feedback watchdog, a late cycle,
+# stale feedback at the monitor, the drives' SYNC loss (EMCY 0x8100)
+TIMING_STOPS = re.compile(
+    r"feedback age [\d.]+ s > 0\.050 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
+    r"|last 0x8100"
+)
 
 CONFIG = f"""
 listen = "tcp/127.0.0.1:{PORT}"
@@ -46,6 +54,7 @@ interface = "socketcan"
 channel = "vcan0"
 simulated_arm = false
 enable_timeout_s = 10.0
+feedback_timeout_s = 0.15  # 7.5 cycles at 50 Hz: the guest's scheduling, not the arm
 """
 
 CLIENT_PY = f"""
@@ -70,9 +79,13 @@ out["state0"] = c.state().model_dump()
 out["enable"] = c.command("enable").model_dump()
 out["reset"] = c.command("reset").model_dump()
 req = api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm={GOAL_TIP_MM!r})))
-resp, final = c.execute_and_wait(req, timeout_s=120.0)
-out["execute"] = resp.model_dump()
-out["final"] = final.model_dump() if final else None
+try:
+    resp, final = c.execute_and_wait(req, timeout_s=120.0)
+    out["execute"] = resp.model_dump()
+    out["final"] = final.model_dump() if final else None
+except ServiceError as exc:  # refused: the test judges the reason
+    out["execute"] = {{"accepted": False, "reason": f"{{exc.error}}: {{exc}}"}}
+    out["final"] = None
 out["state1"] = c.state().model_dump()
 c.close()
 print(json.dumps(out))
@@ -96,7 +109,9 @@ wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell built
 hil_bg sim nice -n -10 "$PY" -m service.cli sim-arm --interface socketcan \\
     --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json"
 wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
-hil_bg serve "$PY" -m service.cli serve --config "$WORK/saroa.toml"
+# the control process before clients and its own planner (nice 19 on top of this), as a
+# deployment would run it (ros2_control gives its loop real-time priority)
+hil_bg serve nice -n -5 "$PY" -m service.cli serve --config "$WORK/saroa.toml"
 hil_bg client "$PY" "$WORK/client.py"
 hil_wait client
 hil_kill serve TERM
@@ -129,16 +144,19 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     assert out["state0"]["operating_state"] == "DISABLED" and out["state0"]["fault_latched"]
     assert out["enable"]["ok"], out["enable"]
     assert out["reset"]["ok"], out["reset"]
+    # SIGTERM: a controlled stop, exit 0, whatever became of the move
+    assert result.output("serve.rc").strip() == "0", result.output("serve.err")[-2000:]
+    records = [json.loads(line) for line in result.output("journal.jsonl").splitlines()]
+    kinds = [r["type"] for r in records]
+    assert kinds[0] == "startup" and kinds[-1] == "shutdown", kinds
     ex, final = out["execute"], out["final"]
     if not ex["accepted"] or final is None or final["result"] != "succeeded":
         reason = (final or {}).get("reason") or ex["reason"]
         assert result.backend == "uml", reason
-        assert any(k in reason for k in TIMING_CHECKS), (ex, final)
+        assert TIMING_STOPS.search(reason), (ex, final)
         pytest.xfail(f"user-mode Linux was too slow for {RATE_HZ} Hz here: {reason}")
     assert final["metrics"]["max_pivot_error_mm"] < 1.0, final["metrics"]
     assert out["state1"]["operating_state"] == "ENABLED", out["state1"]
-    # SIGTERM: a controlled stop, exit 0
-    assert result.output("serve.rc").strip() == "0", result.output("serve.err")[-2000:]
     # the arm's own account: at the plan's goal, at rest
     sim = result.json("sim.json")
     goal_q = ex["plan"]["path"][-1]["joints_rad"]
@@ -146,7 +164,5 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     for n in sim["nodes"]:
         assert n["velocity_rad_s"] == 0.0, n
     # and the journal has the whole story
-    records = [json.loads(line) for line in result.output("journal.jsonl").splitlines()]
-    kinds = [r["type"] for r in records]
-    assert kinds[0] == "startup" and "operation_start" in kinds, kinds
+    assert "operation_start" in kinds, kinds
     assert any(r["type"] == "operation_result" and r["result"] == "succeeded" for r in records)
