@@ -78,8 +78,11 @@ class SafetyShell:
         *,
         t_s: float,
         on_event: Callable[[SafetyEvent], None] | None = None,
+        realignment: bool = False,
     ) -> None:
         self.kin = kin
+        self.realignment = realignment
+        """A realignment's monitor (its limits widen the pivot): only that move runs under it."""
         self.scene = scene
         self.limits = limits
         self.monitor = SafetyMonitor(limits, t_s=t_s)

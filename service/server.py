@@ -541,7 +541,12 @@ class SaroaService:
             self._journal("operation_result", kind="realign", result="rejected", reason=pre.reason)
             return api.ExecuteResponse(accepted=False, reason=f"preflight: {pre.reason}")
         realign_shell = SafetyShell(
-            ctx.kin, ctx.scene, run_limits, t_s=now, on_event=self._on_safety_event
+            ctx.kin,
+            ctx.scene,
+            run_limits,
+            t_s=now,
+            on_event=self._on_safety_event,
+            realignment=True,
         )
         rr = realign_shell.reset(m, drv.drive_status(), now)
         if not rr.ok:
@@ -567,19 +572,25 @@ class SaroaService:
             tip_shift_max_mm=plan.tip_shift_max_mm,
             pivot_limit_mm=run_limits.pivot_error_hard_mm,
         )
-        self._shell = realign_shell
-        reply = self._start_operation(stored)
-        if not (isinstance(reply, api.ExecuteResponse) and reply.accepted):
-            self._shell = shell  # nothing moved: the latched normal monitor stays
-            return reply
+        with self._lock:
+            if self._shell is not shell:
+                return api.ErrorReply(error="busy", message="the monitor changed meanwhile")
+            self._shell = realign_shell
+            try:
+                reply = self._start_operation(stored)
+            except BaseException:
+                self._shell = shell  # nothing moved: the normal monitor stays
+                raise
+            if not (isinstance(reply, api.ExecuteResponse) and reply.accepted):
+                self._shell = shell
+                return reply
         return reply.model_copy(update={"reason": f"accepted: realignment: {plan.reason}"})
 
-    def _end_realignment(self, op: Operation, res: ExecutionResult) -> None:
-        """After a realignment: back to a monitor with the normal limits, reset if aligned."""
+    def _end_realignment(self, op: Operation, res: ExecutionResult, normal: SafetyShell) -> None:
+        """After a realignment: ``normal`` (the monitor with the normal limits that
+        :meth:`_finish_operation` installed, latched) is reset if the arm ended aligned."""
         assert self.rig is not None
         drv = self.rig.driver
-        normal = self._make_shell(op.plan.ctx)
-        self._shell = normal
         if res.outcome is not Outcome.SUCCEEDED:
             why = f"realignment {res.outcome.value}: {res.reason}; send recover or reset"
             self._set_state(OperatingState.FAULT, why)
@@ -735,14 +746,20 @@ class SaroaService:
             stored = found
         if self._state is OperatingState.DISABLED:
             return api.ErrorReply(error="faulted", message="drives disabled: send enable")
-        assert self._shell is not None
-        if self._shell.monitor.latched:
-            cause = self._shell.monitor.cause
-            return api.ErrorReply(
-                error="faulted",
-                message=f"safety latched: {cause.reason if cause else ''}; send reset",
-            )
-        return self._start_operation(stored)
+        with self._lock:  # no operation may finish (and swap the monitor) in between
+            running = self._operation
+            if running is not None and running.result is None:
+                return api.ErrorReply(
+                    error="busy", message=f"operation {running.operation_id} is running"
+                )
+            assert self._shell is not None
+            if self._shell.monitor.latched:
+                cause = self._shell.monitor.cause
+                return api.ErrorReply(
+                    error="faulted",
+                    message=f"safety latched: {cause.reason if cause else ''}; send reset",
+                )
+            return self._start_operation(stored)
 
     def _start_operation(self, stored: StoredPlan) -> BaseModel:
         assert self.rig is not None
@@ -756,6 +773,11 @@ class SaroaService:
                 return api.ErrorReply(error="faulted", message=rr.reason)
             self._shell = shell
         shell = self._shell
+        if shell.realignment != (stored.kind == "realign"):
+            # a realignment's monitor has a widened pivot limit: only its own move runs under it
+            return api.ErrorReply(
+                error="internal", message=f"a {stored.kind} cannot run under this monitor"
+            )
         m = drv.read_state()
         pre = shell.preflight(stored.trajectory, m.q_rad, time.monotonic())
         if not pre.ok:
@@ -868,12 +890,19 @@ class SaroaService:
         return on_cycle
 
     def _finish_operation(self, op: Operation) -> None:
-        if op.result is not None:
-            return
-        res = op.execution.result
-        if res is None:
-            return
-        op.result = res
+        normal: SafetyShell | None = None
+        with self._lock:  # once, from whichever thread sees the end first
+            if op.result is not None:
+                return
+            res = op.execution.result
+            if res is None:
+                return
+            if op.plan.kind == "realign":
+                # the relaxed monitor goes before anything can start under it: a normal
+                # monitor, latched (it comes up holding) until _end_realignment resets it
+                normal = self._make_shell(op.plan.ctx)
+                self._shell = normal
+            op.result = res
         op.shell.end_motion()
         freeze = getattr(self, "_freeze", None)
         if freeze is not None:
@@ -911,8 +940,8 @@ class SaroaService:
             self._publish("safety", event_msg)
             self._journal("safety_event", event=trip)
         # the state first, so that a client that sees the final update sees the state after it
-        if op.plan.kind == "realign":
-            self._end_realignment(op, res)
+        if normal is not None:
+            self._end_realignment(op, res, normal)
         elif res.outcome is Outcome.STOPPED_BY_SAFETY:
             self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
         elif self._state is OperatingState.BUSY:

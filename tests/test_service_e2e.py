@@ -23,6 +23,7 @@ from planning.timing import preload
 from service import api
 from service.client import SaroaClient, ServiceError
 from service.journal import read_journal
+from service.safety_shell import SafetyShell
 from service.server import SaroaService
 from service.settings import load_settings
 
@@ -330,6 +331,7 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     assert final.metrics["operating_state"] == "ENABLED", final.metrics
     snap = client.state()
     assert snap.operating_state == "ENABLED" and not snap.fault_latched, snap
+    assert svc._shell is not None and not svc._shell.realignment  # the normal monitor again
     assert "realigned" in snap.reason
     assert _pivot_error_mm(svc) < 0.2  # on the pivot again (encoder quantisation and lag)
     # the journal has the realignment and its outcome
@@ -348,6 +350,25 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     # an aligned arm needs no realignment
     again = client.recover()
     assert not again.accepted and "already aligned" in again.reason
+
+
+def test_a_plan_never_starts_under_a_realignment_monitor(own_service) -> None:  # type: ignore[no-untyped-def]
+    """The realignment's monitor widens the pivot limit; a normal move is refused under it."""
+    svc, _client = own_service
+    stored, resp = svc.plan(goal(NEAR[0]))
+    assert stored is not None, resp.reason
+    normal = svc._shell
+    assert normal is not None and not normal.realignment
+    relaxed = SafetyShell(
+        normal.kin, normal.scene, normal.limits, t_s=time.monotonic(), realignment=True
+    )
+    svc._shell = relaxed
+    try:
+        reply = svc._start_operation(stored)
+    finally:
+        svc._shell = normal
+    assert isinstance(reply, api.ErrorReply) and reply.error == "internal", reply
+    assert "cannot run under this monitor" in reply.message
 
 
 def test_recover_is_refused_while_busy_and_while_disabled(own_service) -> None:  # type: ignore[no-untyped-def]
