@@ -505,7 +505,8 @@ def client_recover(
             f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
             f" ({state.operating_state}: {state.reason})"
         )
-    raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
+    aligned = final is not None and final.result == "succeeded"
+    raise typer.Exit(0 if aligned and state.operating_state == "ENABLED" else 1)
 
 
 def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:

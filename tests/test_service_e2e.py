@@ -32,15 +32,16 @@ preload()
 # The service runs in this test process with the simulated drives (the embedded default), on
 # a shared 2-core machine: a host stall of 40 ms or more makes it stop the arm, correctly,
 # for timing (a late cycle, stale feedback, the drives' SYNC loss). A test that fails for
-# that reason, and only that, is run again (at most twice); every other failure stands.
+# that reason, and only that, is run again, once; every other failure stands.
 HOST_STALL = [
-    r"ms late > ",
-    r"ms old > ",
-    r"feedback (age|stale|not OK)",
+    r"control cycle [\d.]+ ms late > ",
+    r"feedback [\d.]+ ms old > ",
+    r"feedback age [\d.]+ s > ",  # the driver's watchdog
+    r"feedback stale \(",
     r"0x8100",  # the drives' SYNC loss (EMCY)
     r"0x8130",  # the drives' host-heartbeat loss
 ]
-pytestmark = pytest.mark.flaky(reruns=2, only_rerun=HOST_STALL)
+pytestmark = pytest.mark.flaky(reruns=1, only_rerun=HOST_STALL)
 
 HOME = (810.0, 0.0, -360.0)
 NEAR = [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
