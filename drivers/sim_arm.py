@@ -1015,6 +1015,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--initial-rad", type=_floats, default=None, help="q0 per joint, rad")
     parser.add_argument("--sync-period-s", type=float, default=None, help="fixed step per SYNC")
     parser.add_argument("--heartbeat-ms", type=int, default=100, help="default 0x1017")
+    parser.add_argument(
+        "--sync-loss-timeout-s",
+        type=float,
+        default=0.05,
+        help="no SYNC for this long quick-stops enabled drives (a slow test guest needs more)",
+    )
     parser.add_argument("--robot", default=None, help="robot description TOML (limits)")
     parser.add_argument("--log-level", default="INFO")
     parser.add_argument("--report-json", default=None, help="write the final states here")
@@ -1051,6 +1057,7 @@ def main(argv: list[str] | None = None) -> int:
             qdd_max_rad_s2=robot.qdd_max_rad_s2,
             heartbeat_ms=args.heartbeat_ms,
             sync_period_s=args.sync_period_s,
+            sync_loss_timeout_s=args.sync_loss_timeout_s,
             owns_bus=True,
         )
     except InvalidInputError as exc:

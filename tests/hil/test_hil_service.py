@@ -106,8 +106,10 @@ wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell built
 }
 # the simulated drives stand in for hardware with processors of their own: in the one-CPU
 # guest they get priority over the host's processes (the planner would starve them of SYNC)
+# (and their SYNC-loss watchdog, like the host's feedback watchdog, allows 0.15 s here)
 hil_bg sim nice -n -10 "$PY" -m service.cli sim-arm --interface socketcan \\
-    --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json"
+    --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json" \\
+    --sync-loss-timeout-s 0.15
 wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
 # the control process before clients and its own planner (nice 19 on top of this), as a
 # deployment would run it (ros2_control gives its loop real-time priority)
