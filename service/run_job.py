@@ -417,6 +417,7 @@ def _run_on(
         + counts.get("emcy", 0),
         "frames": counts,
         "safety_event": shell.first_trip_json(),
+        "safety_findings": [e.to_json() for e in shell.first_trip_findings()],
         "injected": None if inject is None else inject.value,
         "inject_at_s": None if inject is None else inject_at_s,
         "cycles_to_reaction": None,

@@ -89,6 +89,9 @@ class SafetyShell:
         self.on_event = on_event
         self.events: collections.deque[SafetyEvent] = collections.deque(maxlen=512)
         self.trips: list[SafetyEvent] = []
+        # per trip: every finding of the worst severity in the step that tripped (the cause
+        # is their root; a HARD organ finding beside a late cycle is kept here, not lost)
+        self.trip_findings: list[tuple[SafetyEvent, ...]] = []
         self.streaming = False
         self._prev_drive: DriveStatus | None = None
         self._last_measured_q: FloatArray | None = None
@@ -242,6 +245,8 @@ class SafetyShell:
                     self.on_event(e)
         if verdict.entered and verdict.cause is not None and self.monitor.latched:
             self.trips.append(verdict.cause)
+            worst = max((e.severity for e in verdict.events), default=None)
+            self.trip_findings.append(tuple(e for e in verdict.events if e.severity is worst))
         action = _ACTION[verdict.action]
         reason = verdict.cause.reason if verdict.cause is not None else verdict.reason
         return GuardDecision(action, send, reason, verdict.events)
@@ -263,9 +268,19 @@ class SafetyShell:
     def first_trip(self, since: int = 0) -> SafetyEvent | None:
         """The first trip at or after index ``since`` of :attr:`trips` (the length of
         ``trips`` when an execution started), not the startup latch; None if none."""
-        for e in self.trips[since:]:
-            if e.check.value != "startup":
-                return e
+        k = self._first_trip_index(since)
+        return self.trips[k] if k is not None else None
+
+    def first_trip_findings(self, since: int = 0) -> tuple[SafetyEvent, ...]:
+        """Every worst-severity finding of the step of :meth:`first_trip` (its cause among
+        them); empty if there was no trip."""
+        k = self._first_trip_index(since)
+        return self.trip_findings[k] if k is not None else ()
+
+    def _first_trip_index(self, since: int) -> int | None:
+        for k in range(since, len(self.trips)):
+            if self.trips[k].check.value != "startup":
+                return k
         return None
 
     def first_trip_json(self, since: int = 0) -> dict[str, Any] | None:

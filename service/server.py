@@ -918,6 +918,7 @@ class SaroaService:
             result=res.outcome.value,
             reason=res.reason,
             safety_event=trip,
+            safety_findings=[e.to_json() for e in op.shell.first_trip_findings(op.trips_from)],
             summary=summary,
         )
         if op.recorder is not None:

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from safety.events import Check, Severity
 from safety.monitor import MonitorState
 from service.safety_shell import SafetyShell, timing_limits
-from tests.test_safety_common import drive_status, measured, world
+from tests.test_safety_common import drive_status, measured, pose_near_organ, world
 
 
 def _shell_at(t_s: float) -> tuple[SafetyShell, np.ndarray]:
@@ -50,3 +51,21 @@ def test_a_motion_owns_the_monitor_until_it_ends() -> None:
     shell.end_motion()
     dec = shell.watch_idle(measured(q), drive_status(), clock)
     assert dec is not None and shell.monitor.last_t_s == 10.1
+
+
+def test_a_trip_keeps_every_worst_finding_of_its_step_beside_the_root_cause() -> None:
+    """A cycle 50 ms late (HARD: past the 40 ms feedback watchdog) whose measurement has the
+    tip 1 mm from the bladder: the cause is the late cycle (the root), and the organ finding
+    is kept with it for the record."""
+    shell, _ = _shell_at(10.0)
+    q_near = pose_near_organ("bladder", "bladder", 1.0)
+    dec = shell.on_feedback(measured(q_near), drive_status(), None, 10.004, 0.050)
+    assert shell.monitor.state is MonitorState.QUICK_STOPPED
+    assert "control cycle 50.00 ms late" in dec.reason
+    first = shell.first_trip()
+    assert first is not None and first.check is Check.DEADLINE
+    findings = shell.first_trip_findings()
+    assert first in findings and all(e.severity is Severity.HARD for e in findings)
+    organ = [e for e in findings if e.check is Check.ORGAN_CLEARANCE]
+    assert organ and organ[0].surface == "bladder" and organ[0].value < 2.0
+    assert shell.first_trip_findings(since=len(shell.trips)) == ()
