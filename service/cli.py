@@ -403,6 +403,17 @@ def client_plan(
         raise typer.Exit(1)
 
 
+def _echo_accepted(resp: Any, as_json: bool) -> NoReturn:
+    """Print an ``ExecuteResponse`` (JSON, or one line) and exit 0 if it was accepted."""
+    typer.echo(
+        resp.model_dump_json()
+        if as_json
+        else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
+        f"{resp.operation_id or ''}"
+    )
+    raise typer.Exit(0 if resp.accepted else 1)
+
+
 @client_app.command("execute")
 def client_execute(
     plan_id: Annotated[str | None, typer.Option(help="a stored plan's id")] = None,
@@ -436,14 +447,7 @@ def client_execute(
     with _client(connect, key_prefix) as c:
         try:
             if not wait:
-                resp = c.execute(req)
-                typer.echo(
-                    resp.model_dump_json()
-                    if as_json
-                    else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
-                    f"{resp.operation_id or ''}"
-                )
-                raise typer.Exit(0 if resp.accepted else 1)
+                _echo_accepted(c.execute(req), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("executing", total=1.0)
                 resp, final = c.execute_and_wait(
@@ -477,14 +481,7 @@ def client_recover(
     with _client(connect, key_prefix) as c:
         try:
             if not wait:
-                resp = c.recover()
-                typer.echo(
-                    resp.model_dump_json()
-                    if as_json
-                    else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
-                    f"{resp.operation_id or ''}"
-                )
-                raise typer.Exit(0 if resp.accepted else 1)
+                _echo_accepted(c.recover(), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("realigning", total=1.0)
                 resp, final = c.recover_and_wait(

@@ -530,7 +530,8 @@ class SaroaService:
             tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
         )
         if plan.status is RealignStatus.NOT_NEEDED:
-            return api.ExecuteResponse(accepted=False, reason=f"{plan.reason}; send reset")
+            then = "; send reset" if shell.monitor.latched else ""
+            return api.ExecuteResponse(accepted=False, reason=f"{plan.reason}{then}")
         if not plan.ok or plan.trajectory is None:
             return api.ExecuteResponse(accepted=False, reason=plan.reason)
         now = time.monotonic()

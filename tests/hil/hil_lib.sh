@@ -18,6 +18,7 @@
 #   hil_wait NAME               wait for NAME; sets HIL_RC to its exit status (128+N if killed by
 #                               signal N) and writes it to $OUT/NAME.rc; always returns 0
 #   hil_sleep SECS              sleep without forking (a fork+exec costs ~0.1 s under UML)
+#   hil_wait_line FILE TEXT SECS  wait until a line of FILE contains TEXT; returns 1 on timeout
 #   hil_wait_file PATH [SECS]   wait until PATH exists (whole seconds, default 30); returns 1
 #                               on timeout
 # Whatever is still running when the script ends is killed.
@@ -59,6 +60,19 @@ hil_sleep() {
     else
         read -r -t "$1" -u "$HIL_SLEEP_FD" _ || true
     fi
+}
+
+hil_wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell builtins only)
+    local i=0 line
+    while [ "$i" -lt $(($3 * 20)) ]; do
+        if [ -e "$1" ]; then
+            while IFS= read -r line; do [[ $line == *"$2"* ]] && return 0; done < "$1"
+        fi
+        hil_sleep 0.05
+        i=$((i + 1))
+    done
+    echo "hil_wait_line: no '$2' in $1 after $3 s" >&2
+    return 1
 }
 
 hil_wait_file() {

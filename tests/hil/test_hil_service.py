@@ -92,25 +92,13 @@ print(json.dumps(out))
 """
 
 SCRIPT = """
-wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell builtins only)
-    local i=0 line
-    while [ "$i" -lt $(($3 * 20)) ]; do
-        if [ -e "$1" ]; then
-            while IFS= read -r line; do [[ $line == *"$2"* ]] && return 0; done < "$1"
-        fi
-        hil_sleep 0.05
-        i=$((i + 1))
-    done
-    echo "wait_line: no '$2' in $1 after $3 s" >&2
-    return 1
-}
 # the simulated drives stand in for hardware with processors of their own: in the one-CPU
 # guest they get priority over the host's processes (the planner would starve them of SYNC)
 # (and their SYNC-loss watchdog, like the host's feedback watchdog, allows 0.15 s here)
 hil_bg sim nice -n -10 "$PY" -m service.cli sim-arm --interface socketcan \\
     --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json" \\
     --sync-loss-timeout-s 0.15
-wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
+hil_wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
 # the control process before clients and its own planner (nice 19 on top of this), as a
 # deployment would run it (ros2_control gives its loop real-time priority)
 hil_bg serve nice -n -5 "$PY" -m service.cli serve --config "$WORK/saroa.toml"

@@ -112,25 +112,13 @@ finally:
 """
 
 SCRIPT = """
-wait_line() {  # FILE TEXT SECS: until a line of FILE contains TEXT (shell builtins only)
-    local i=0 line
-    while [ "$i" -lt $(($3 * 20)) ]; do
-        if [ -e "$1" ]; then
-            while IFS= read -r line; do [[ $line == *"$2"* ]] && return 0; done < "$1"
-        fi
-        hil_sleep 0.05
-        i=$((i + 1))
-    done
-    echo "wait_line: no '$2' in $1 after $3 s" >&2
-    return 1
-}
 hil_bg sim "$PY" -m service.cli sim-arm --interface socketcan --channel "$CAN_CHANNEL" \\
     --initial-rad "$Q0" --report-json "$OUT/sim.json"
 if [ "$MODE" != none ]; then
     hil_bg watch "$PY" "$WORK/watch.py" "$MODE" "$STALL_S"
     hil_wait_file "$OUT/watch.ready" 60 || exit 92
 fi
-wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
+hil_wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
 hil_bg run "$PY" -m service.cli run --interface socketcan --channel "$CAN_CHANNEL" --json \\
     --rate "$RATE_HZ"
 hil_wait run
