@@ -371,7 +371,34 @@ def _eberly_plane_case(e: FloatArray, y: FloatArray, iterations: int) -> FloatAr
     return out
 
 
-class AnalyticScene:
+class RayCastScene:
+    """``r(theta, phi)`` from per-surface ray hits: subclasses give ``_hits(directions)``,
+    (N, 3) unit rays -> (N, S) mm from the port to each surface (no hemisphere mask)."""
+
+    def _hits(self, directions: FloatArray) -> FloatArray:
+        raise NotImplementedError
+
+    def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
+        """``r(theta, phi)`` along unit directions (N, 3): the first forbidden surface, mm.
+
+        Rays with ``z >= 0`` (not into the lower hemisphere) get 0.
+        """
+        d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
+        r = np.min(self._hits(d), axis=1)
+        return np.asarray(np.where(d[:, 2] < 0.0, r, 0.0))
+
+    def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
+        """Index into ``surface_names`` of the surface each ray meets first, (N,)."""
+        return np.asarray(np.argmin(self._hits(directions), axis=1))
+
+    def radial_map(self, theta_rad: FloatArray, phi_rad: FloatArray) -> FloatArray:
+        """``r(theta, phi)`` on angle arrays of equal shape, mm."""
+        shape = np.shape(theta_rad)
+        e = direction(np.ravel(theta_rad), np.ravel(phi_rad))
+        return self.radial_distance_mm(e).reshape(shape)
+
+
+class AnalyticScene(RayCastScene):
     """A scene of analytic ellipsoids; implements :class:`RadialScene` in closed form."""
 
     def __init__(self, spec: SceneSpec) -> None:
@@ -421,25 +448,6 @@ class AnalyticScene:
     def _hits(self, directions: FloatArray) -> FloatArray:
         d = np.atleast_2d(directions)
         return np.stack([p.ray_hit_mm(self.port_mm, d) for p in self.primitives], axis=1)
-
-    def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
-        """``r(theta, phi)`` along unit directions (N, 3): the first forbidden surface, mm.
-
-        Rays with ``z >= 0`` (not into the lower hemisphere) get 0.
-        """
-        d = np.atleast_2d(directions)
-        r = np.min(self._hits(d), axis=1)
-        return np.asarray(np.where(d[:, 2] < 0.0, r, 0.0))
-
-    def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
-        """Index into :attr:`primitives` of the surface each ray hits first, (N,)."""
-        return np.asarray(np.argmin(self._hits(directions), axis=1))
-
-    def radial_map(self, theta_rad: FloatArray, phi_rad: FloatArray) -> FloatArray:
-        """``r(theta, phi)`` on angle arrays of equal shape, mm."""
-        shape = np.shape(theta_rad)
-        e = direction(np.ravel(theta_rad), np.ravel(phi_rad))
-        return self.radial_distance_mm(e).reshape(shape)
 
     def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
         """Exact star-shaped test for tip and shaft: depth < r(direction) - margin, (N,)."""

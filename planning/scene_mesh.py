@@ -65,7 +65,14 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from planning.kinematics import ArmSetup
-from planning.scene import AnalyticScene, Forbidden, Scene, SceneError, direction
+from planning.scene import (
+    AnalyticScene,
+    Forbidden,
+    RayCastScene,
+    Scene,
+    SceneError,
+    direction,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -758,7 +765,7 @@ class _Geometry:
         return self.port_tolerance_mm if self.port_gap_mm > 0.0 else 0.0
 
 
-class MeshScene:
+class MeshScene(RayCastScene):
     """A scene of closed triangle meshes; implements :class:`planning.scene.Scene`.
 
     ``surfaces``: exactly one ``kind="cavity"`` surface and any number of organs (see
@@ -869,25 +876,6 @@ class MeshScene:
                 t_out = _segmented_min(ray[exit_], t[exit_], n)
                 out[:, j] = np.where(t_out < t_in * (1.0 - 1e-12), 0.0, t_in)
         return out
-
-    def radial_distance_mm(self, directions: FloatArray) -> FloatArray:
-        """``r`` along unit directions (N, 3) from the port: the first forbidden surface, mm.
-
-        Rays with ``z >= 0`` (not into the lower hemisphere) get 0, as in the analytic scene.
-        """
-        d = np.atleast_2d(np.asarray(directions, dtype=np.float64))
-        r = np.min(self._hits(d), axis=1)
-        return np.asarray(np.where(d[:, 2] < 0.0, r, 0.0))
-
-    def boundary_primitive(self, directions: FloatArray) -> NDArray[np.int_]:
-        """Index into :attr:`surface_names` of the surface each ray meets first, (N,)."""
-        return np.asarray(np.argmin(self._hits(directions), axis=1))
-
-    def radial_map(self, theta_rad: FloatArray, phi_rad: FloatArray) -> FloatArray:
-        """``r(theta, phi)`` on angle arrays of equal shape, mm."""
-        shape = np.shape(theta_rad)
-        e = direction(np.ravel(theta_rad), np.ravel(phi_rad))
-        return self.radial_distance_mm(e).reshape(shape)
 
     def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
         """Star-shaped test for tip and shaft: below the port and depth < r - margin, (N,).
