@@ -178,6 +178,7 @@ class ErrorReply(_Strict):
         "unreachable",
         "busy",
         "faulted",
+        "state_stale",
         "not_found",
         "internal",
     ]

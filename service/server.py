@@ -79,6 +79,10 @@ QUERYABLES = (
 )
 
 
+class StateStale(RuntimeError):
+    """A request needs the arm's measured state, and no valid one came in time."""
+
+
 class OperatingState(enum.Enum):
     """CRTK-style operating state."""
 
@@ -404,6 +408,8 @@ class SaroaService:
         except api.PayloadError as exc:
             self._journal("request", kind=kind, rejected=exc.reply.message)
             return exc.reply
+        except StateStale as exc:
+            return api.ErrorReply(error="state_stale", message=str(exc))
         except BadInput as exc:
             err = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
             return api.ErrorReply(error=err, message=str(exc))
@@ -476,7 +482,7 @@ class SaroaService:
                 return self._cmd(False, f"cannot re-enable the drives: {res.reason}")
         wait_for_feedback(self.rig)
         _wait_at_rest(self.rig, 3.0)
-        rr = self._shell.reset(drv.read_state(), drv.drive_status(), time.monotonic())
+        rr = self._shell.reset(current_state(self.rig), drv.drive_status(), time.monotonic())
         if not rr.ok:
             return self._cmd(False, rr.reason)
         self._set_state(OperatingState.ENABLED, "reset: enabled, holding position")
@@ -514,9 +520,12 @@ class SaroaService:
                 )
         wait_for_feedback(self.rig)
         _wait_at_rest(self.rig, 3.0)
-        m = drv.read_state()
+        m = current_state(self.rig)
         if not m.ok:
-            return api.ErrorReply(error="faulted", message=f"no valid feedback: {m.reason}")
+            wait = f"{CURRENT_STATE_WAIT_S:.1f} s"
+            return api.ErrorReply(
+                error="state_stale", message=f"no valid measured state within {wait} ({m.reason})"
+            )
         shell = self._shell
         ctx = next((c for c in self._contexts.values() if c.scene is shell.scene), None)
         if ctx is None:
@@ -638,9 +647,12 @@ class SaroaService:
     ) -> FloatArray:
         if target is None:
             assert self.rig is not None
-            m = self.rig.driver.read_state()
+            m = current_state(self.rig)
             if not m.ok:
-                raise BadInput(f"{label}: no valid measured state ({m.reason})")
+                raise StateStale(
+                    f"{label}: no valid measured state within {CURRENT_STATE_WAIT_S:.1f} s "
+                    f"({m.reason})"
+                )
             return np.asarray(m.q_rad[:3], dtype=np.float64)
         if isinstance(target, api.TipTarget):
             try:
@@ -747,6 +759,7 @@ class SaroaService:
             stored = found
         if self._state is OperatingState.DISABLED:
             return api.ErrorReply(error="faulted", message="drives disabled: send enable")
+        current_state(self.rig)  # wait (outside the lock) for a valid sample to preflight from
         with self._lock:  # no operation may finish (and swap the monitor) in between
             running = self._operation
             if running is not None and running.result is None:
@@ -1026,6 +1039,24 @@ class SaroaService:
             if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
                 self.rig.driver.quick_stop()
                 self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")
+
+
+CURRENT_STATE_WAIT_S = 1.0  # MoveIt's CurrentStateMonitor default wait for a recent state
+
+
+def current_state(rig: ArmRig, wait_s: float = CURRENT_STATE_WAIT_S) -> MeasuredState:
+    """The arm's measured state, waiting up to ``wait_s`` s for a valid one.
+
+    As MoveIt's ``CurrentStateMonitor::waitForCurrentState``: a request that needs the
+    arm's state waits for a sample newer than the feedback watchdog allows, rather than
+    failing on one late frame. Returns the last read (not OK) when none came in time.
+    """
+    t_end = time.monotonic() + wait_s
+    m = rig.driver.read_state()
+    while not m.ok and time.monotonic() < t_end:
+        time.sleep(0.005)
+        m = rig.driver.read_state()
+    return m
 
 
 def _wait_at_rest(rig: ArmRig, timeout_s: float) -> None:

@@ -372,6 +372,56 @@ def test_a_plan_never_starts_under_a_realignment_monitor(own_service) -> None:  
     assert "cannot run under this monitor" in reply.message
 
 
+def test_current_state_waits_out_a_late_frame_and_returns_the_last_read_if_none_comes() -> None:
+    from types import SimpleNamespace
+
+    from drivers.base import FeedbackStatus
+    from service.server import current_state
+
+    reads: list[str] = []
+
+    def read_state(after: int) -> SimpleNamespace:
+        reads.append("r")
+        ok = len(reads) > after
+        return SimpleNamespace(ok=ok, status=FeedbackStatus.OK if ok else None, n=len(reads))
+
+    late = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(3)))
+    m = current_state(late, wait_s=1.0)  # type: ignore[arg-type]
+    assert m.ok and m.n == 4
+    reads.clear()
+    never = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(10**9)))
+    t0 = time.monotonic()
+    m = current_state(never, wait_s=0.1)  # type: ignore[arg-type]
+    assert not m.ok and m.n == len(reads) > 1
+    assert time.monotonic() - t0 >= 0.1
+
+
+def test_a_plan_from_the_measured_state_waits_then_reports_it_stale(own_service) -> None:  # type: ignore[no-untyped-def]
+    """A plan without a start plans from the measured state. With every drive silent no
+    valid state comes: after the MoveIt-style wait the reply is ``state_stale``, naming the
+    feedback's age; the service lives on and plans again once the drives speak."""
+    svc, client = own_service
+    assert svc.rig is not None and svc.rig.sim is not None
+    for node in range(1, 6):
+        svc.rig.sim.silence(node)
+    try:
+        wait_for(lambda: svc.rig is not None and not svc.rig.driver.read_state().ok)
+        t0 = time.monotonic()
+        with pytest.raises(ServiceError) as stale:
+            client.plan(goal(NEAR[0]))
+        waited_s = time.monotonic() - t0
+    finally:
+        for node in range(1, 6):
+            svc.rig.sim.silence(node, False)
+    assert stale.value.error == "state_stale", stale.value
+    assert "no valid measured state within 1.0 s" in stale.value.message
+    assert "feedback age" in stale.value.message, stale.value.message
+    assert waited_s >= 1.0, waited_s
+    wait_for(lambda: svc.rig is not None and svc.rig.driver.read_state().ok)
+    reset_or_recover(client)
+    assert client.plan(goal(NEAR[0])).status == "success"
+
+
 def test_recover_is_refused_while_busy_and_while_disabled(own_service) -> None:  # type: ignore[no-untyped-def]
     _svc, client = own_service
     resp = client.execute(api.ExecuteRequest(plan=goal(FAR)))

@@ -35,11 +35,12 @@ PORT = 7461
 HOME_TIP_MM = (810.0, 0.0, -360.0)  # service.server.HOME_TIP_MM: where the arm rests
 GOAL_TIP_MM = (795.0, 20.0, -365.0)  # a short move near it
 SIM_READY = "sim arm: nodes"
-# exactly the stops this slow guest causes: the driver's feedback watchdog, a late cycle,
-# stale feedback at the monitor, the drives' SYNC loss (EMCY 0x8100)
+# exactly the stops this slow guest causes: the driver's feedback watchdog (0.15 s on this
+# rig, as CONFIG sets it), a late cycle, stale feedback at the monitor, the drives' SYNC loss
+# (EMCY 0x8100), and no valid measured state for a whole second (``state_stale``)
 TIMING_STOPS = re.compile(
-    r"feedback age [\d.]+ s > 0\.050 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
-    r"|last 0x8100"
+    r"feedback age [\d.]+ s > 0\.150 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
+    r"|last 0x8100|no valid measured state within 1\.0 s"
 )
 
 CONFIG = f"""
@@ -84,7 +85,7 @@ try:
     out["execute"] = resp.model_dump()
     out["final"] = final.model_dump() if final else None
 except ServiceError as exc:  # refused: the test judges the reason
-    out["execute"] = {{"accepted": False, "reason": f"{{exc.error}}: {{exc}}"}}
+    out["execute"] = {{"accepted": False, "reason": f"{{exc.error}}: {{exc.message}}"}}
     out["final"] = None
 out["state1"] = c.state().model_dump()
 c.close()
