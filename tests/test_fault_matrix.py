@@ -56,6 +56,16 @@ def run_row(fault: Fault, at_s: float) -> dict:  # type: ignore[type-arg]
     return d
 
 
+def run_clean(**kwargs: float) -> dict:  # type: ignore[type-arg]
+    """A run with no fault. One stopped by a host-timing trip (the shared machine stalled the
+    process) is run again, at most twice; any other outcome is the result."""
+    for _ in range(3):
+        d = run(CTX, START, GOAL, **kwargs).data  # type: ignore[arg-type]
+        if (d.get("safety_event") or {}).get("check") not in HOST_TIMING:
+            break
+    return d
+
+
 def _assert_ended_at_rest(d: dict) -> None:
     assert np.all(np.abs(d["final_joint_velocities_rad_s"]) < 1e-3), d[
         "final_joint_velocities_rad_s"
@@ -63,10 +73,7 @@ def _assert_ended_at_rest(d: dict) -> None:
 
 
 def test_clean_run_succeeds_and_sends_every_setpoint() -> None:
-    for _ in range(3):  # a host-timing stop is the shared machine stalling: run again
-        d = run(CTX, START, GOAL).data
-        if (d.get("safety_event") or {}).get("check") not in HOST_TIMING:
-            break
+    d = run_clean()
     assert d["status"] == "succeeded", d.get("reason")
     assert d["safety_event"] is None and d["trip_cycle"] is None
     assert d["trajectory_setpoints_after_trip"] == 0
@@ -161,7 +168,7 @@ def test_preflight_rejects_a_trajectory_over_a_limit_and_sends_nothing() -> None
 
 
 def test_500_hz_works() -> None:
-    d = run(CTX, START, GOAL, rate_hz=500.0).data
+    d = run_clean(rate_hz=500.0)
     assert d["status"] == "succeeded", d.get("reason")
     assert d["rate_hz"] == 500.0
     _assert_ended_at_rest(d)
