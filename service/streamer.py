@@ -102,6 +102,8 @@ class Outcome(enum.Enum):
     CANCELLED = "cancelled"
     STOPPED_BY_SAFETY = "stopped_by_safety"
     FAILED = "failed"
+    PAUSED = "paused"
+    """A controlled stop on request that leaves the operation open (``resume`` continues it)."""
 
 
 class Phase(enum.Enum):
@@ -183,6 +185,9 @@ class ExecutionResult:
     stop_ramp_setpoints: int = 0
     trajectory_setpoints_sent: int = 0
     rejected_setpoints: int = 0
+    stop_from_index: int | None = None
+    """The trajectory index the controlled-stop ramp started from (``ramp(index)``), if one
+    ran: with the trajectory it gives where on the path the arm came to rest."""
 
     def summary(self, q_traj_rad: FloatArray) -> dict[str, Any]:
         """Tracking error per joint, period jitter and late cycles, as plain data."""
@@ -232,7 +237,8 @@ class Execution:
     ``q_rad`` (K, 5) sampled at ``control_period_s``; ``ramp`` builds the controlled-stop
     ramp from the trajectory index reached. ``settle_tolerance_rad`` and ``settle_timeout_s``
     decide when the arm is at the goal after the last setpoint. Thread-safe controls:
-    :meth:`cancel` (controlled stop) and :meth:`estop` (quick stop).
+    :meth:`cancel` (controlled stop), :meth:`pause` (the same stop, ending ``PAUSED``) and
+    :meth:`estop` (quick stop).
     """
 
     def __init__(
@@ -275,6 +281,8 @@ class Execution:
         self._trip: tuple[int, GuardDecision] | None = None
         self._outcome: tuple[Outcome, str] | None = None
         self._stop_kind: Outcome | None = None
+        self._stop_from: int | None = None
+        self._estop: GuardDecision | None = None
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
@@ -285,6 +293,12 @@ class Execution:
         """Controlled stop along the path (thread-safe)."""
         with self._lock:
             self._requests.append(("cancel", reason))
+
+    def pause(self, reason: str = "paused by request") -> None:
+        """Controlled stop along the path that ends ``PAUSED``, not ``CANCELLED``; ignored
+        once the last trajectory setpoint is out (thread-safe)."""
+        with self._lock:
+            self._requests.append(("pause", reason))
 
     def estop(self, reason: str = "emergency stop requested") -> None:
         """Quick stop (thread-safe)."""
@@ -331,10 +345,10 @@ class Execution:
         for request, reason in requests:
             if request == "estop":
                 fb = GuardDecision(GuardAction.QUICK_STOP, False, reason)
-                self._stop_kind = Outcome.CANCELLED
+                self._estop = fb
             elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
-                self._stop_kind = Outcome.CANCELLED
+                self._stop_kind = Outcome.PAUSED if request == "pause" else Outcome.CANCELLED
         if fb.action is GuardAction.QUICK_STOP:
             self._quick_stop(fb, i, measured, t_plan, now_s, late)
             return
@@ -384,8 +398,9 @@ class Execution:
 
     def _begin_ramp(self, dec: GuardDecision, i: int) -> None:
         self._trip = self._trip or (i, dec)
+        self._stop_from = max(self.k - 1, 0)
         try:
-            ramp = np.asarray(self.ramp_fn(max(self.k - 1, 0)), dtype=np.float64)
+            ramp = np.asarray(self.ramp_fn(self._stop_from), dtype=np.float64)
         except Exception as exc:  # a broken ramp must still stop the arm
             self._quick_stop(
                 GuardDecision(GuardAction.QUICK_STOP, False, f"stop ramp failed: {exc!r}"),
@@ -415,7 +430,9 @@ class Execution:
         self._trip = self._trip or (i, dec)
         if measured is not None:
             self.log.add(t_plan, now_s, late, None, measured.q_rad, 0)
-        outcome = self._stop_kind or Outcome.STOPPED_BY_SAFETY
+        # an estop on request is a cancellation; any other quick stop is the monitor's, even
+        # in the ramp of a cancel or a pause
+        outcome = Outcome.CANCELLED if dec is self._estop else Outcome.STOPPED_BY_SAFETY
         self._finish(outcome, dec.reason or "quick stop")
 
     def _settle(self, measured: MeasuredState) -> None:
@@ -454,5 +471,6 @@ class Execution:
             stop_ramp_setpoints=self._counts["ramp"],
             trajectory_setpoints_sent=self._counts["traj"],
             rejected_setpoints=self._counts["rejected"],
+            stop_from_index=self._stop_from,
         )
         self._done.set()
