@@ -149,6 +149,9 @@ class SafetyShell:
         would put the monitor's clock ahead of it: a CLOCK trip)."""
         with self._lock:
             self._motion = True
+            # a new stream: its first step starts from the measured position (see
+            # _on_setpoint), not from the last motion's final step velocity
+            self._prev_sp_qd = None
 
     def end_motion(self) -> None:
         """The streaming loop is done with the monitor; :meth:`watch_idle` steps again."""
@@ -264,6 +267,16 @@ class SafetyShell:
             return np.asarray(r.q_rad[1:])
 
         return ramp
+
+    def stop_point(self, traj: Trajectory, k: int) -> tuple[float, FloatArray]:
+        """Where the controlled stop from trajectory index ``k`` comes to rest: the
+        trajectory time ``tau`` (s) on the path, and the ramp's last setpoint (5,) rad (the
+        same ramp as :meth:`stop_ramp_for`'s, recomputed: it is a pure function)."""
+        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+        r = controlled_stop(traj, float(traj.t_s[min(k, len(traj.t_s) - 1)]), qdd_max)
+        if not r.ok:
+            raise RuntimeError(f"controlled stop ramp: {r.reason}")
+        return float(r.tau_s[-1]), np.asarray(r.q_rad[-1], dtype=np.float64)
 
     def first_trip(self, since: int = 0) -> SafetyEvent | None:
         """The first trip at or after index ``since`` of :attr:`trips` (the length of

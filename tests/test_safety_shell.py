@@ -69,3 +69,31 @@ def test_a_trip_keeps_every_worst_finding_of_its_step_beside_the_root_cause() ->
     organ = [e for e in findings if e.check is Check.ORGAN_CLEARANCE]
     assert organ and organ[0].surface == "bladder" and organ[0].value < 2.0
     assert shell.first_trip_findings(since=len(shell.trips)) == ()
+
+
+def test_a_new_motion_does_not_inherit_the_last_motion_s_setpoint_velocity() -> None:
+    """Seen in the service: a motion ended with its last step moving q1 at 3 mrad/s (a stop
+    ramp's last period); the next motion's first setpoint (the arm's own position, velocity
+    0) was judged against that velocity: 0.75 rad/s^2 > 0.70, a SOFT trip at cycle 0."""
+    shell, q = _shell_at(10.0)
+    dt = 0.004
+    step = np.array([0.003 * dt, 0, 0, 0, 0])
+    shell.begin_motion()
+    t, prev = 10.0, None
+    for k in range(1, 4):
+        t += dt
+        shell.on_feedback(measured(q), drive_status(), prev, t, 0.0)
+        sp = q + k * step
+        dec = shell.on_setpoint(sp, prev, dt, t)
+        assert dec.send and not dec.events, dec.events
+        prev = sp
+    shell.end_motion()
+    assert prev is not None
+    t += 0.5
+    shell.watch_idle(measured(prev), drive_status(), lambda: t)
+    shell.begin_motion()
+    t += dt
+    shell.on_feedback(measured(prev), drive_status(), None, t, 0.0)
+    dec = shell.on_setpoint(prev, None, dt, t)  # the first setpoint: hold where it is
+    assert dec.send and not [e for e in dec.events if e.severity >= Severity.SOFT], dec.events
+    assert shell.monitor.state is MonitorState.NORMAL
