@@ -537,7 +537,9 @@ def _register(name: str, doc: str) -> None:
 
 
 for _name, _doc in (
-    ("cancel", "Controlled stop of the running operation."),
+    ("cancel", "Controlled stop of the running operation (or end a paused one)."),
+    ("pause", "Controlled stop along the path; the operation stays open (PAUSED)."),
+    ("resume", "Continue the paused operation along the rest of its path."),
     ("estop", "Quick stop (CiA 402) now."),
     ("enable", "Enable the drives (holding position)."),
     ("disable", "Disable the drives."),

@@ -77,7 +77,7 @@ class SaroaClient:
         return out
 
     def command(self, name: str) -> api.CommandResponse:
-        """``cancel``, ``estop``, ``enable``, ``disable`` or ``reset``."""
+        """``cancel``, ``pause``, ``resume``, ``estop``, ``enable``, ``disable`` or ``reset``."""
         out: api.CommandResponse = self._call(name, api.CommandRequest(), api.CommandResponse)
         return out
 

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from planning.metrics import path_metrics
 from planning.planner import PlanResult
+from planning.resume import ResumePlan, plan_resume
 from planning.robot import RobotDescription
 from planning.timing import Trajectory, time_parameterize
 
@@ -58,7 +59,22 @@ class PlanOutcome:
     roadmap_edges: NDArray[np.int_]
 
 
-def _context(job: PlanJob) -> Any:
+@dataclass(frozen=True)
+class ResumeJob:
+    """Re-time the rest of a paused trajectory (:func:`planning.resume.plan_resume`)."""
+
+    scene: str
+    scene_path: str | None
+    robot: RobotDescription
+    trajectory: Trajectory
+    tau_s: float
+    q_from_rad: FloatArray  # (5,)
+    velocity_scaling: float
+    acceleration_scaling: float
+    tip_speed_max_mm_s: float
+
+
+def _context(job: PlanJob | ResumeJob) -> Any:
     from service.planning_job import PlanningContext
 
     key = job.scene
@@ -93,6 +109,21 @@ def run_job(job: PlanJob) -> PlanOutcome:
         metrics = path_metrics(ctx.scene, res.q_rad, res.tip_mm).as_dict()
     rm = planner.roadmap
     return PlanOutcome(res, traj, metrics, plan_time, rm.nodes, rm.edges)
+
+
+def run_resume(job: ResumeJob) -> ResumePlan:
+    """The timed remainder of a paused trajectory (TOPPRA holds the GIL for 5-10 ms)."""
+    ctx = _context(job)
+    return plan_resume(
+        job.trajectory,
+        job.tau_s,
+        job.q_from_rad,
+        ctx.robot,
+        ctx.kin,
+        velocity_scaling=job.velocity_scaling,
+        acceleration_scaling=job.acceleration_scaling,
+        tip_speed_max_mm_s=job.tip_speed_max_mm_s,
+    )
 
 
 def _lower_priority() -> None:
@@ -154,6 +185,10 @@ class PlanWorker:
     def submit(self, job: PlanJob) -> concurrent.futures.Future[PlanOutcome]:
         """Queue a job."""
         return self._pool.submit(run_job, job)
+
+    def submit_resume(self, job: ResumeJob) -> concurrent.futures.Future[ResumePlan]:
+        """Queue the re-timing of a paused trajectory's remainder."""
+        return self._pool.submit(run_resume, job)
 
     def wait_ready(self, timeout_s: float = 60.0) -> bool:
         """Block until the worker has imported everything (first use is slow)."""

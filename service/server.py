@@ -5,16 +5,26 @@ One process holds a zenoh session (listen endpoint, multicast scouting off), the
 cached per scene, the safety monitor, the streaming loop, rerun recordings and the journal.
 
 Threads: zenoh's callbacks only parse and hand work to a bounded queue (or answer the
-instant commands: ``state``, ``cancel``, ``estop``); one worker thread plans and starts
-executions; the SYNC cycle streams; a supervisor thread publishes state and progress and
-closes finished operations. Every request gets a reply or a structured error; none can stop
-the service.
+instant commands: ``state``, ``cancel``, ``pause``, ``estop``); one worker thread plans and
+starts executions (and resumes paused ones); the SYNC cycle streams; a supervisor thread
+publishes state and progress and closes finished operations.
+
+An operation runs to its final result through one or more segments: ``pause`` is the
+controlled stop along the path (:mod:`safety.stop_ramp`) that leaves the operation open,
+PAUSED, holding on the path under the idle monitor; ``resume`` re-times the rest of the same
+path from rest (:mod:`planning.resume`, in the planning process), preflights it from the
+measured state and streams it as the next segment; ``cancel`` or ``estop`` while paused end
+the operation cancelled, and a monitor trip while paused ends it stopped by safety (CRTK's
+pause/resume; the dVRK's arms hold position while paused).
+
+Every request gets a reply or a structured error; none can stop the service.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import enum
 import gc
 import json
@@ -37,6 +47,7 @@ from drivers.base import MeasuredState
 from planning.kinematics import SaroaKinematics
 from planning.planner import PlanStatus
 from planning.realign import RealignStatus, plan_realignment
+from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
 from planning.timing import Trajectory
@@ -46,7 +57,7 @@ from safety.realign import preflight_realignment
 from service import api
 from service.arm_rig import ArmRig, open_rig
 from service.journal import Journal
-from service.plan_worker import PlanJob, PlanWorker
+from service.plan_worker import PlanJob, PlanWorker, ResumeJob
 from service.planning_job import BadInput, PlanningContext
 from service.recording import OperationRecorder
 from service.run_job import gc_frozen, wait_for_feedback
@@ -71,6 +82,8 @@ QUERYABLES = (
     "execute",
     "recover",
     "cancel",
+    "pause",
+    "resume",
     "estop",
     "enable",
     "disable",
@@ -126,6 +139,29 @@ class Operation:
     extremes: dict[str, float] = field(
         default_factory=lambda: {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
     )
+    trajectory: Trajectory | None = None
+    """The segment being streamed (the plan's trajectory, then each resumed remainder)."""
+    on_cycle: Any = None
+    """The recorder's cycle logger, shared by the segments (one timeline)."""
+    paused: bool = False
+    pause_tau_s: float = 0.0
+    """Where on ``trajectory`` (its time, s) the pause ramp came to rest."""
+    pause_q_rad: FloatArray | None = None
+    """The pause ramp's last setpoint (5,) rad: where the arm holds, on the path."""
+    done_fraction: float = 0.0
+    """The operation's progress when the current segment started, 0..1."""
+    segments: int = 1
+
+    @property
+    def segment(self) -> Trajectory:
+        return self.trajectory if self.trajectory is not None else self.plan.trajectory
+
+    @property
+    def progress(self) -> float:
+        """0..1 over all segments: trajectory time done, as a fraction of the whole."""
+        if self.paused:
+            return self.done_fraction
+        return self.done_fraction + (1.0 - self.done_fraction) * self.execution.progress
 
 
 @dataclass
@@ -228,9 +264,7 @@ class SaroaService:
             return
         op = self._operation
         if op is not None and op.result is None:
-            op.execution.cancel(f"service stopping: {reason}")
-            op.execution.wait(15.0)
-            self._finish_operation(op)
+            self._stop_operation(op, f"service stopping: {reason}")
         self._stop.set()
         with contextlib.suppress(queue.Full):
             self._queue.put_nowait(None)
@@ -343,7 +377,7 @@ class SaroaService:
         def handler(query: zenoh.Query) -> None:
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                if kind in ("state", "cancel", "estop"):
+                if kind in ("state", "cancel", "pause", "estop"):
                     self._reply(query, self._handle_instant(kind, payload))
                     return
                 try:
@@ -404,6 +438,8 @@ class SaroaService:
             self._journal("request", kind=kind, request=creq.model_dump())
             if kind == "recover":
                 return self.recover()
+            if kind == "resume":
+                return self.resume()
             return self._command(kind)
         except api.PayloadError as exc:
             self._journal("request", kind=kind, rejected=exc.reply.message)
@@ -434,8 +470,21 @@ class SaroaService:
             if not running:
                 return self._cmd(False, "no operation is running")
             assert op is not None
+            if op.paused:
+                self._finish_operation(op, (Outcome.CANCELLED, "cancelled while paused"))
+                return self._cmd(True, f"paused operation {op.operation_id} cancelled")
             op.execution.cancel("cancelled by request")
             return self._cmd(True, f"controlled stop of {op.operation_id} requested")
+        if kind == "pause":
+            if not running:
+                return self._cmd(False, "no operation is running")
+            assert op is not None
+            if op.paused:
+                return self._cmd(False, f"operation {op.operation_id} is already paused")
+            if op.plan.kind == "realign":
+                return self._cmd(False, "a realignment cannot be paused: cancel or estop it")
+            op.execution.pause("paused by request")
+            return self._cmd(True, f"controlled stop of {op.operation_id} to pause requested")
         if kind == "estop":
             if running:
                 assert op is not None
@@ -444,6 +493,8 @@ class SaroaService:
             self._set_state(
                 OperatingState.FAULT, "emergency stop: quick stop commanded; send reset to recover"
             )
+            if running and op is not None and op.paused:
+                self._finish_operation(op, (Outcome.CANCELLED, "emergency stop while paused"))
             return self._cmd(True, "quick stop commanded")
         if running:
             return self._cmd(False, f"busy with operation {op.operation_id if op else ''}")
@@ -734,14 +785,12 @@ class SaroaService:
         op = self._operation
         if op is not None and op.result is None:
             if not req.preempt:
+                what = "paused; send resume, cancel" if op.paused else "running; send cancel"
                 return api.ErrorReply(
                     error="busy",
-                    message=f"operation {op.operation_id} is running; send cancel, or "
-                    "execute with preempt",
+                    message=f"operation {op.operation_id} is {what}, or execute with preempt",
                 )
-            op.execution.cancel("preempted by a new request")
-            op.execution.wait(15.0)
-            self._finish_operation(op)
+            self._stop_operation(op, "preempted by a new request")
             _wait_at_rest(self.rig, 3.0)
         if req.plan is not None:
             stored, response = self.plan(req.plan)
@@ -805,13 +854,14 @@ class SaroaService:
         recorder = self._recorder(op_id, stored)
         traj = stored.trajectory
         extremes = {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
+        on_cycle = self._cycle_logger(recorder, ctx.kin, ctx.scene, extremes)
         execution = Execution(
             drv,
             shell,
             traj.q_rad,
             traj.control_period_s,
             shell.stop_ramp_for(traj),
-            on_cycle=self._cycle_logger(recorder, ctx.kin, ctx.scene, extremes),
+            on_cycle=on_cycle,
         )
         op = Operation(
             op_id,
@@ -822,6 +872,8 @@ class SaroaService:
             time.monotonic(),
             trips_from=len(shell.trips),
             extremes=extremes,
+            trajectory=traj,
+            on_cycle=on_cycle,
         )
         self._operation = op
         self._set_state(OperatingState.BUSY, f"executing {op_id}")
@@ -903,14 +955,168 @@ class SaroaService:
 
         return on_cycle
 
-    def _finish_operation(self, op: Operation) -> None:
+    def _stop_operation(self, op: Operation, reason: str) -> None:
+        """End a running or paused operation: a controlled stop (or, paused, just the end)."""
+        if op.paused:
+            self._finish_operation(op, (Outcome.CANCELLED, reason))
+            return
+        op.execution.cancel(reason)
+        op.execution.wait(15.0)
+        self._finish_operation(op)
+        if op.result is None:  # it paused instead (its pause ramp came before the cancel)
+            self._finish_operation(op, (Outcome.CANCELLED, reason))
+
+    def _enter_pause(self, op: Operation, res: ExecutionResult) -> None:
+        """The segment's pause ramp has brought the arm to rest on the path: hold, PAUSED."""
+        with self._lock:
+            if op.result is not None or op.paused:
+                return
+            seg = op.segment
+            k = res.stop_from_index if res.stop_from_index is not None else len(seg.t_s) - 1
+            tau, q_hold = op.shell.stop_point(seg, k)
+            op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
+            op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
+        op.shell.end_motion()  # the supervisor's idle watch guards the hold
+        freeze = getattr(self, "_freeze", None)
+        if freeze is not None:
+            freeze.__exit__(None, None, None)
+            self._freeze = None
+        self._journal(
+            "operation_paused",
+            operation_id=op.operation_id,
+            reason=res.reason,
+            progress=op.progress,
+            trajectory_time_s=tau,
+            hold_joints_rad=[float(v) for v in q_hold],
+        )
+        if op.recorder is not None:
+            op.recorder.log_operating_state(
+                time.monotonic() - op.started_s, "paused", f"{res.reason} at t={tau:.2f} s"
+            )
+        self._set_state(
+            OperatingState.PAUSED,
+            f"operation {op.operation_id} paused at {100 * op.progress:.0f} %, holding on "
+            "the path; send resume or cancel",
+        )
+        self._put(
+            f"{self.prefix}/operation/{op.operation_id}",
+            api.OperationUpdate(
+                operation_id=op.operation_id,
+                phase="paused",
+                progress=op.progress,
+                t_s=time.monotonic(),
+                reason=res.reason,
+            ),
+        )
+
+    def resume(self) -> api.CommandResponse | api.ErrorReply:
+        """Continue a paused operation along the rest of its path, re-timed from rest.
+
+        Refused, the operation staying paused, when the monitor is latched, the measured
+        state is stale, the arm is not where the pause left it (the hold tolerance of the
+        preflight's start check), or the remainder fails its timing or preflight.
+        """
+        assert self.rig is not None
+        op = self._operation
+        if op is None or op.result is not None or not op.paused:
+            return self._cmd(False, "no operation is paused")
+        shell = op.shell
+        if shell.monitor.latched:
+            cause = shell.monitor.cause
+            return self._cmd(
+                False, f"safety latched: {cause.reason if cause else ''}; cancel, then reset"
+            )
+        m = current_state(self.rig)
+        if not m.ok:
+            return api.ErrorReply(error="state_stale", message=f"resume: {m.reason}")
+        req = op.plan.request
+        assert req is not None and op.pause_q_rad is not None  # realignments never pause
+        path = self.settings.scene_files.get(req.scene)
+        job = ResumeJob(
+            scene=req.scene,
+            scene_path=str(path) if path else None,
+            robot=self.robot,
+            trajectory=op.segment,
+            tau_s=op.pause_tau_s,
+            q_from_rad=op.pause_q_rad,
+            velocity_scaling=req.velocity_scaling,
+            acceleration_scaling=req.acceleration_scaling,
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        assert self.worker is not None
+        plan = self.worker.submit_resume(job).result(timeout=60.0)
+        if plan.status is ResumeStatus.AT_GOAL:
+            self._finish_operation(op, (Outcome.SUCCEEDED, f"resumed at the goal: {plan.reason}"))
+            return self._cmd(True, f"operation {op.operation_id}: {plan.reason}")
+        if not plan.ok or plan.trajectory is None:
+            return self._cmd(False, f"resume: {plan.reason}; still paused")
+        traj = plan.trajectory
+        drv = self.rig.driver
+        with self._lock:  # a cancel or estop may have ended it meanwhile
+            if op.result is not None or not op.paused or self._operation is not op:
+                return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
+            pre = shell.preflight(traj, drv.read_state().q_rad, time.monotonic())
+            if not pre.ok:
+                return self._cmd(False, f"resume preflight: {pre.reason}; still paused")
+            op.execution = Execution(
+                drv,
+                shell,
+                traj.q_rad,
+                traj.control_period_s,
+                shell.stop_ramp_for(traj),
+                on_cycle=op.on_cycle,
+            )
+            op.trajectory, op.paused, op.pause_q_rad = traj, False, None
+            op.segments += 1
+            self._set_state(OperatingState.BUSY, f"executing {op.operation_id} (resumed)")
+            self._journal(
+                "operation_resumed",
+                operation_id=op.operation_id,
+                segment=op.segments,
+                duration_s=traj.duration_s,
+                reason=plan.reason,
+            )
+            if op.recorder is not None:
+                op.recorder.log_operating_state(
+                    time.monotonic() - op.started_s, "resumed", plan.reason
+                )
+            self._freeze = gc_frozen(thaw=False)
+            self._freeze.__enter__()
+            shell.begin_motion()
+            try:
+                op.execution.start()
+            except BaseException:
+                shell.end_motion()
+                raise
+        self._put(
+            f"{self.prefix}/operation/{op.operation_id}",
+            api.OperationUpdate(
+                operation_id=op.operation_id,
+                phase="resumed",
+                progress=op.progress,
+                t_s=time.monotonic(),
+                reason=plan.reason,
+            ),
+        )
+        return self._cmd(True, f"resumed {op.operation_id}: {plan.reason}")
+
+    def _finish_operation(self, op: Operation, end: tuple[Outcome, str] | None = None) -> None:
+        """Close the operation with its segment's result (or ``end``'s outcome and reason
+        instead: a paused operation cancelled, or resumed at the goal, or tripped while
+        paused). A segment that ended PAUSED does not close it: it pauses."""
         normal: SafetyShell | None = None
+        res = op.execution.result
+        if res is not None and res.outcome is Outcome.PAUSED and end is None:
+            self._enter_pause(op, res)
+            return
         with self._lock:  # once, from whichever thread sees the end first
             if op.result is not None:
                 return
             res = op.execution.result
             if res is None:
                 return
+            if end is not None:
+                res = dataclasses.replace(res, outcome=end[0], reason=end[1])
             if op.plan.kind == "realign":
                 # the relaxed monitor goes before anything can start under it: a normal
                 # monitor, latched (it comes up holding) until _end_realignment resets it
@@ -924,7 +1130,7 @@ class SaroaService:
             self._freeze = None
         first = op.shell.first_trip(op.trips_from)  # this operation's, not an earlier one's
         trip = first.to_json() if first is not None else None
-        summary = res.summary(op.plan.trajectory.q_rad)
+        summary = res.summary(op.segment.q_rad)
         self._journal(
             "operation_result",
             operation_id=op.operation_id,
@@ -959,7 +1165,7 @@ class SaroaService:
             self._end_realignment(op, res, normal)
         elif res.outcome is Outcome.STOPPED_BY_SAFETY:
             self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
-        elif self._state is OperatingState.BUSY:
+        elif self._state in (OperatingState.BUSY, OperatingState.PAUSED):
             self._set_state(
                 OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
             )
@@ -968,7 +1174,7 @@ class SaroaService:
             api.OperationUpdate(
                 operation_id=op.operation_id,
                 phase="final",
-                progress=op.execution.progress,
+                progress=op.progress,
                 t_s=time.monotonic(),
                 result=res.outcome.value,
                 reason=res.reason,
@@ -978,6 +1184,7 @@ class SaroaService:
                     **op.extremes,
                     "recording": str(op.recorder.path) if op.recorder else None,
                     "kind": op.plan.kind,
+                    "segments": op.segments,
                     "operating_state": self._state.value,
                     "operating_state_reason": self._state_reason,
                 },
@@ -1010,6 +1217,16 @@ class SaroaService:
             ),
         )
         op = self._operation
+        if op is not None and op.result is None and op.paused:
+            # holding on the path: the monitor watches as when idle; a trip ends it
+            dec = self._shell.watch_idle(m, self.rig.driver.drive_status(), time.monotonic)
+            if dec is not None and (dec.action.value >= 1 or self._shell.monitor.latched):
+                if dec.action.value >= 2:
+                    self.rig.driver.quick_stop()
+                self._finish_operation(
+                    op, (Outcome.STOPPED_BY_SAFETY, f"while paused: {dec.reason}")
+                )
+            return
         if op is not None and op.result is None:
             sp = op.execution.last_setpoint
             if sp is not None:
@@ -1025,7 +1242,7 @@ class SaroaService:
                     api.OperationUpdate(
                         operation_id=op.operation_id,
                         phase="progress",
-                        progress=op.execution.progress,
+                        progress=op.progress,
                         t_s=now,
                     ),
                 )

@@ -100,6 +100,9 @@ def reset_or_recover(c: SaroaClient) -> None:
 def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
     _svc, endpoint = service
     c = SaroaClient(endpoint, timeout_s=60.0)
+    if c.state().operating_state in ("BUSY", "PAUSED"):  # an earlier test failed mid-move
+        c.command("cancel")
+        wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
     r = c.command("enable")
     assert r.ok, r.reason
     reset_or_recover(c)  # an earlier test may have left the arm quick-stopped off the pivot
@@ -237,6 +240,117 @@ def test_cancel_mid_motion_is_a_controlled_stop(client, service) -> None:  # typ
     assert final.metrics["trajectory_setpoints_after_trip"] == 0
     wait_for(lambda: at_rest(svc))
     assert client.state().operating_state == "ENABLED"  # a cancel is not a fault
+
+
+def _follow(
+    client: SaroaClient, req: api.ExecuteRequest, accepted: list[api.ExecuteResponse] | None = None
+) -> tuple[list[api.OperationUpdate], threading.Event]:
+    """Execute and wait in a thread: the updates as they come, and set when it ended."""
+    updates: list[api.OperationUpdate] = []
+    done = threading.Event()
+
+    def run() -> None:
+        resp, _final = client.execute_and_wait(req, on_progress=updates.append)
+        if accepted is not None:
+            accepted.append(resp)
+        done.set()
+
+    threading.Thread(target=run, daemon=True).start()
+    return updates, done
+
+
+def _progressed(client: SaroaClient, updates: list[api.OperationUpdate], fraction: float) -> None:
+    """Until the operation's progress passes ``fraction``; the failure names its last update
+    (a final one carries the reason it ended) and the service's state."""
+
+    def why() -> str:
+        snap = client.state()
+        last = updates[-1] if updates else None
+        return f"last update {last!r}; state {snap.operating_state}: {snap.reason}"
+
+    wait_for(
+        lambda: any(u.phase == "progress" and u.progress > fraction for u in updates), 15.0, why
+    )
+
+
+def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, service) -> None:  # type: ignore[no-untyped-def]
+    """CRTK pause/resume: a controlled stop along the path that leaves the operation open;
+    the arm holds on the path (pivot held), PAUSED; resume streams the rest of the same path
+    from rest, and the operation ends succeeded at the plan's goal, in two segments."""
+    svc, _ = service
+    assert svc.rig is not None and svc.rig.sim is not None
+    assert not client.command("pause").ok and not client.command("resume").ok  # nothing runs
+    accepted: list[api.ExecuteResponse] = []
+    updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)), accepted)
+    _progressed(client, updates, 0.25)
+    r = client.command("pause")
+    assert r.ok, r.reason
+    wait_state(client, "PAUSED", 10.0)
+    wait_for(lambda: any(u.phase == "paused" for u in updates))  # published after the state
+    paused = next(u for u in updates if u.phase == "paused")
+    op_id = paused.operation_id
+    snap = client.state()
+    assert snap.operation_id == op_id and not snap.fault_latched
+    wait_for(lambda: at_rest(svc))
+    assert _pivot_error_mm(svc) < 1.0  # stopped along the path: the pivot is held
+    assert not client.command("pause").ok  # already paused
+    with pytest.raises(ServiceError) as busy:  # one operation at a time, paused or not
+        client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
+    assert busy.value.error == "busy" and "paused" in busy.value.message
+    time.sleep(0.3)
+    assert not done.is_set() and client.state().operating_state == "PAUSED"
+    r = client.command("resume")
+    assert r.ok, r.reason
+    assert done.wait(40)
+    final = updates[-1]
+    expect(final, "succeeded")
+    assert final.operation_id == op_id and final.metrics is not None
+    assert final.metrics["segments"] == 2 and final.metrics["max_pivot_error_mm"] < 1.0
+    assert final.progress == pytest.approx(1.0)
+    prog = [u.progress for u in updates]
+    assert prog == sorted(prog), prog  # progress never goes back across the pause
+    assert [u.phase for u in updates].count("resumed") == 1
+    # at the plan's goal, by the simulated arm's own account
+    assert accepted and accepted[0].plan is not None
+    goal_q = accepted[0].plan.path[-1].joints_rad
+    np.testing.assert_allclose(svc.rig.sim.true_q_rad, goal_q, atol=0.01)
+    records = read_journal(svc.settings.journal_path).records
+    mine = [r for r in records if r.get("operation_id") == op_id]
+    kinds = [r["type"] for r in mine]
+    assert kinds.index("operation_paused") < kinds.index("operation_resumed")
+    assert mine[-1]["type"] == "operation_result" and mine[-1]["result"] == "succeeded"
+    assert client.state().operating_state == "ENABLED"
+
+
+def test_cancel_while_paused_ends_the_operation_cancelled(client) -> None:  # type: ignore[no-untyped-def]
+    updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
+    _progressed(client, updates, 0.1)
+    assert client.command("pause").ok
+    wait_state(client, "PAUSED", 10.0)
+    r = client.command("cancel")
+    assert r.ok and "cancelled" in r.reason, r.reason
+    assert done.wait(10)
+    expect(updates[-1], "cancelled")
+    assert updates[-1].reason == "cancelled while paused"
+    assert updates[-1].metrics is not None and updates[-1].metrics["segments"] == 1
+    assert client.state().operating_state == "ENABLED"
+    assert not client.command("resume").ok  # nothing is paused any more
+
+
+def test_a_fault_while_paused_stops_the_operation_by_safety(own_service) -> None:  # type: ignore[no-untyped-def]
+    svc, client = own_service
+    assert svc.rig is not None and svc.rig.sim is not None
+    updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
+    _progressed(client, updates, 0.1)
+    assert client.command("pause").ok
+    wait_state(client, "PAUSED", 10.0)
+    svc.rig.sim.inject_emcy(2, 0x2310)
+    assert done.wait(10)
+    final = updates[-1]
+    expect(final, "stopped_by_safety")
+    assert final.reason.startswith("while paused: "), final.reason
+    assert client.state().operating_state == "FAULT"
+    assert not client.command("resume").ok
 
 
 def test_estop_quick_stops_and_latches_until_reset(own_service) -> None:  # type: ignore[no-untyped-def]
