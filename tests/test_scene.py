@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from planning.scene import (
@@ -187,3 +187,42 @@ def test_analytic_scene_file_round_trip(tmp_path) -> None:
     assert isinstance(s, AnalyticScene)
     e = direction(np.linspace(np.pi / 2 + 0.1, np.pi, 20), np.linspace(0, 6, 20))
     assert np.allclose(s.radial_distance_mm(e), src.radial_distance_mm(e))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    radii=st.tuples(*(st.floats(5.0, 200.0) for _ in range(3))),
+    scale=st.floats(0.05, 20.0),
+    seed=st.integers(0, 2**16),
+)
+def test_the_ellipsoid_root_converges_fast_to_a_closest_point(
+    radii: tuple[float, float, float], scale: float, seed: int
+) -> None:
+    """Eberly's root within 20 iterations (a Newton step landing on a bracket end once sent
+    converged rows back to bisection: every call ran about 50, and stopped early it was
+    not converged), and the closest point it gives is on the surface and along the surface
+    normal from the query point."""
+    from planning import scene as scene_mod
+
+    e = np.sort(np.asarray(radii))[::-1].copy()
+    assume(e[0] - e[2] > 1e-3)  # an ellipsoid, not a sphere (spheres are closed form)
+    rng = np.random.default_rng(seed)
+    y = np.abs(rng.normal(size=(64, 3))) * e * scale
+    y = y[y[:, 2] > 1e-6 * e[2]]  # off the short-axis plane (its own closed-form case)
+    assume(len(y) > 0)
+    z = y / e
+    g = np.einsum("ni,ni->n", z, z) - 1.0
+    r = (e / e[-1]) ** 2
+    rz = r * z
+    lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
+    hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
+    s = scene_mod._eberly_root(rz, r, lo, hi, 20)  # at most 20 iterations
+    x = r * y / (s[:, None] + r)  # the closest point, first octant
+    on_surface = np.einsum("ni,ni->n", x / e, x / e)
+    assert np.allclose(on_surface, 1.0, atol=1e-9)
+    # y - x is along the normal x / e^2 at x
+    n = x / e**2
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    d = y - x
+    cross = np.linalg.norm(np.cross(d, n), axis=1)
+    assert np.all(cross <= 1e-7 * (1.0 + np.linalg.norm(d, axis=1))), cross.max()
