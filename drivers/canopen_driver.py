@@ -61,6 +61,11 @@ LOG = logging.getLogger(__name__)
 
 # --- configuration ---------------------------------------------------------------------------
 
+CLASSICAL_CAN_MAX_BITRATE_BPS = 1_000_000
+"""Classical CAN (ISO 11898-1/-2) signals at up to 1 Mbit/s; CiA 301's bit-timing table
+ends there too. A higher figure would make the bus-load check pass for a load the wire
+cannot carry."""
+
 
 @dataclass(frozen=True)
 class CanopenConfig:
@@ -142,6 +147,11 @@ class CanopenConfig:
                 raise InvalidInputError(f"{name} {value} outside [0, {limit}]")
         if not -32768 <= self.quick_stop_option <= 32767:
             raise InvalidInputError(f"quick_stop_option {self.quick_stop_option} is not int16")
+        if not 0 < self.bitrate_bps <= CLASSICAL_CAN_MAX_BITRATE_BPS:
+            raise InvalidInputError(
+                f"bitrate_bps {self.bitrate_bps} outside (0, {CLASSICAL_CAN_MAX_BITRATE_BPS}] "
+                "bit/s (classical CAN)"
+            )
         if self.emcy_history < 1:
             raise InvalidInputError(f"emcy_history {self.emcy_history} must be >= 1")
         interpolation_period(self.sync_period_s)  # raises if not representable in 0x60C2

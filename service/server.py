@@ -483,7 +483,12 @@ class SaroaService:
                 return self._cmd(False, f"operation {op.operation_id} is already paused")
             if op.plan.kind == "realign":
                 return self._cmd(False, "a realignment cannot be paused: cancel or estop it")
-            op.execution.pause("paused by request")
+            if not op.execution.pause("paused by request"):
+                return self._cmd(
+                    False,
+                    f"too late to pause {op.operation_id}: its last setpoint is out, or it is "
+                    "already stopping",
+                )
             return self._cmd(True, f"controlled stop of {op.operation_id} to pause requested")
         if kind == "estop":
             if running:

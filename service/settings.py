@@ -35,7 +35,9 @@ class BusSettings(BaseModel):
     node_ids: tuple[int, int, int, int, int] = Field(
         (1, 2, 3, 4, 5), description="CANopen node id of each joint's drive"
     )
-    bitrate: int = Field(1_000_000, gt=0, description="bit/s, for the bus-load check")
+    bitrate: int = Field(
+        1_000_000, gt=0, le=1_000_000, description="bit/s (classical CAN: <= 1 Mbit/s)"
+    )
     max_bus_load: float = Field(0.7, gt=0.0, le=1.0, description="refuse rates above this")
     enable_timeout_s: float = Field(2.0, gt=0.0, description="CiA 402 start-up timeout")
     feedback_timeout_s: float = Field(

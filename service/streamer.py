@@ -294,11 +294,15 @@ class Execution:
         with self._lock:
             self._requests.append(("cancel", reason))
 
-    def pause(self, reason: str = "paused by request") -> None:
-        """Controlled stop along the path that ends ``PAUSED``, not ``CANCELLED``; ignored
-        once the last trajectory setpoint is out (thread-safe)."""
+    def pause(self, reason: str = "paused by request") -> bool:
+        """Controlled stop along the path that ends ``PAUSED``, not ``CANCELLED``
+        (thread-safe). False, and nothing asked, once the trajectory is no longer running
+        (its last setpoint is out, or a stop has begun): there is nothing left to pause."""
         with self._lock:
+            if self.phase is not Phase.RUNNING:
+                return False
             self._requests.append(("pause", reason))
+            return True
 
     def estop(self, reason: str = "emergency stop requested") -> None:
         """Quick stop (thread-safe)."""

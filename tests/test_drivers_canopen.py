@@ -87,6 +87,8 @@ def test_config_refuses_1khz_on_1mbit() -> None:
         ({"sync_period_s": 0.0041234567}, "not representable in 0x60C2"),
         ({"heartbeat_producer_ms": 70000}, r"heartbeat_producer_ms 70000 outside \[0, 65535\]"),
         ({"scales": (SCALE,)}, "scales has 1 entries, need 5"),
+        ({"bitrate_bps": 2_000_000}, r"bitrate_bps 2000000 outside \(0, 1000000\] bit/s"),
+        ({"bitrate_bps": 0}, r"bitrate_bps 0 outside"),
     ],
 )
 def test_config_validation(kwargs: dict[str, object], message: str) -> None:

@@ -132,7 +132,7 @@ def test_cancel_ramps_down_and_ends_cancelled() -> None:
 def test_pause_is_the_same_stop_but_ends_paused_with_where_it_started() -> None:
     ex, drv, _ = start()
     cycles(ex, drv, 20)
-    ex.pause("hold on")
+    assert ex.pause("hold on")
     run_to_end(ex, drv)
     r = ex.result
     assert r is not None and r.outcome is Outcome.PAUSED and r.reason == "hold on"
@@ -144,7 +144,7 @@ def test_pause_is_the_same_stop_but_ends_paused_with_where_it_started() -> None:
 def test_pause_after_the_last_setpoint_is_ignored_and_the_move_succeeds() -> None:
     ex, drv, _ = start()
     cycles(ex, drv, K)  # every trajectory setpoint is out: settling
-    ex.pause()
+    assert not ex.pause()  # refused: nothing left to pause
     run_to_end(ex, drv)
     assert ex.result is not None and ex.result.outcome is Outcome.SUCCEEDED
 
