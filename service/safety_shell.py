@@ -67,6 +67,10 @@ def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyL
     )
 
 
+TRIPS_KEPT = 256
+"""Trips (and their findings) a shell keeps; an operation reads its own right after it ends."""
+
+
 class SafetyShell:
     """Safety monitor + checks for one scene and arm set-up, fed by the loop."""
 
@@ -89,6 +93,9 @@ class SafetyShell:
         self.on_event = on_event
         self.events: collections.deque[SafetyEvent] = collections.deque(maxlen=512)
         self.trips: list[SafetyEvent] = []
+        """The latest trips (at most ``TRIPS_KEPT``; older ones are dropped in halves)."""
+        self.trips_dropped = 0
+        """How many trips were dropped from the front of :attr:`trips`."""
         # per trip: every finding of the worst severity in the step that tripped (the cause
         # is their root; a HARD organ finding beside a late cycle is kept here, not lost)
         self.trip_findings: list[tuple[SafetyEvent, ...]] = []
@@ -250,6 +257,10 @@ class SafetyShell:
             self.trips.append(verdict.cause)
             worst = max((e.severity for e in verdict.events), default=None)
             self.trip_findings.append(tuple(e for e in verdict.events if e.severity is worst))
+            if len(self.trips) > TRIPS_KEPT:  # a service runs for months: bound the history
+                drop = len(self.trips) // 2
+                del self.trips[:drop], self.trip_findings[:drop]
+                self.trips_dropped += drop
         action = _ACTION[verdict.action]
         reason = verdict.cause.reason if verdict.cause is not None else verdict.reason
         return GuardDecision(action, send, reason, verdict.events)
@@ -278,9 +289,14 @@ class SafetyShell:
             raise RuntimeError(f"controlled stop ramp: {r.reason}")
         return float(r.tau_s[-1]), np.asarray(r.q_rad[-1], dtype=np.float64)
 
+    @property
+    def trip_count(self) -> int:
+        """Trips since the shell was made (kept and dropped): an execution's ``since``."""
+        return self.trips_dropped + len(self.trips)
+
     def first_trip(self, since: int = 0) -> SafetyEvent | None:
-        """The first trip at or after index ``since`` of :attr:`trips` (the length of
-        ``trips`` when an execution started), not the startup latch; None if none."""
+        """The first trip numbered ``since`` or later (``since``: :attr:`trip_count` when an
+        execution started), not the startup latch; None if none (or dropped)."""
         k = self._first_trip_index(since)
         return self.trips[k] if k is not None else None
 
@@ -291,7 +307,7 @@ class SafetyShell:
         return self.trip_findings[k] if k is not None else ()
 
     def _first_trip_index(self, since: int) -> int | None:
-        for k in range(since, len(self.trips)):
+        for k in range(max(since - self.trips_dropped, 0), len(self.trips)):
             if self.trips[k].check.value != "startup":
                 return k
         return None

@@ -135,7 +135,7 @@ class Operation:
     last_progress_s: float = 0.0
     result: ExecutionResult | None = None
     trips_from: int = 0
-    """``len(shell.trips)`` when it started: its own trips come after."""
+    """``shell.trip_count`` when it started: its own trips come after."""
     extremes: dict[str, float] = field(
         default_factory=lambda: {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
     )
@@ -875,7 +875,7 @@ class SaroaService:
             shell,
             recorder,
             time.monotonic(),
-            trips_from=len(shell.trips),
+            trips_from=shell.trip_count,
             extremes=extremes,
             trajectory=traj,
             on_cycle=on_cycle,

@@ -68,7 +68,7 @@ def test_a_trip_keeps_every_worst_finding_of_its_step_beside_the_root_cause() ->
     assert first in findings and all(e.severity is Severity.HARD for e in findings)
     organ = [e for e in findings if e.check is Check.ORGAN_CLEARANCE]
     assert organ and organ[0].surface == "bladder" and organ[0].value < 2.0
-    assert shell.first_trip_findings(since=len(shell.trips)) == ()
+    assert shell.first_trip_findings(since=shell.trip_count) == ()
 
 
 def test_a_new_motion_does_not_inherit_the_last_motion_s_setpoint_velocity() -> None:
@@ -97,3 +97,28 @@ def test_a_new_motion_does_not_inherit_the_last_motion_s_setpoint_velocity() -> 
     dec = shell.on_setpoint(prev, None, dt, t)  # the first setpoint: hold where it is
     assert dec.send and not [e for e in dec.events if e.severity >= Severity.SOFT], dec.events
     assert shell.monitor.state is MonitorState.NORMAL
+
+
+def test_the_trip_history_is_bounded_and_numbered_absolutely() -> None:
+    """A long-lived service trips and resets many times: the shell keeps the latest
+    TRIPS_KEPT trips, and an execution's own first trip is still found by its number."""
+    from service.safety_shell import TRIPS_KEPT
+
+    shell, q = _shell_at(10.0)
+    t = 10.0
+    since = []
+    for _ in range(TRIPS_KEPT + 40):
+        since.append(shell.trip_count)
+        t += 0.004
+        shell.on_feedback(measured(q), drive_status(), None, t, 0.050)  # HARD: 50 ms late
+        assert shell.monitor.latched
+        t += 0.5
+        assert shell.reset(measured(q), drive_status(), t).ok
+    assert len(shell.trips) <= TRIPS_KEPT and shell.trips_dropped > 0
+    assert shell.trip_count == shell.trips_dropped + len(shell.trips)
+    last = shell.first_trip(since[-1])
+    assert last is not None and last is shell.trips[-1]
+    assert shell.first_trip(shell.trip_count) is None  # none after the last
+    # a number dropped long ago: the first kept trip after it (the startup latch is gone)
+    assert shell.trips[0].check.value == "deadline"
+    assert shell.first_trip(0) is shell.trips[0]
