@@ -470,11 +470,8 @@ class SaroaService:
             if not running:
                 return self._cmd(False, "no operation is running")
             assert op is not None
-            if op.paused:
-                self._finish_operation(op, (Outcome.CANCELLED, "cancelled while paused"))
-                return self._cmd(True, f"paused operation {op.operation_id} cancelled")
-            op.execution.cancel("cancelled by request")
-            return self._cmd(True, f"controlled stop of {op.operation_id} requested")
+            ok, what = self._end_operation(op, "cancelled by request")
+            return self._cmd(ok, f"{op.operation_id}: {what}")
         if kind == "pause":
             if not running:
                 return self._cmd(False, "no operation is running")
@@ -491,15 +488,13 @@ class SaroaService:
                 )
             return self._cmd(True, f"controlled stop of {op.operation_id} to pause requested")
         if kind == "estop":
-            if running:
-                assert op is not None
-                op.execution.estop("emergency stop requested")
             drv.quick_stop()  # the monitor latches on the next check (drives not enabled)
             self._set_state(
                 OperatingState.FAULT, "emergency stop: quick stop commanded; send reset to recover"
             )
-            if running and op is not None and op.paused:
-                self._finish_operation(op, (Outcome.CANCELLED, "emergency stop while paused"))
+            if running:
+                assert op is not None
+                self._end_operation(op, "emergency stop requested", quick=True)
             return self._cmd(True, "quick stop commanded")
         if running:
             return self._cmd(False, f"busy with operation {op.operation_id if op else ''}")
@@ -960,59 +955,88 @@ class SaroaService:
 
         return on_cycle
 
+    def _end_operation(
+        self, op: Operation, reason: str, *, quick: bool = False
+    ) -> tuple[bool, str]:
+        """Cancel (``quick``: estop) an operation in whatever phase it is, atomically with
+        respect to ``resume`` and the supervisor (under the service lock): a paused one, or
+        one whose segment has just ended paused, is closed now, cancelled; a running segment
+        gets the stop request, and closes when it ends. (ok, what happened)."""
+        with self._lock:
+            if op.result is not None:
+                return False, f"already ended: {op.result.outcome.value}"
+            seg = op.execution.result
+            if op.paused or (seg is not None and seg.outcome is Outcome.PAUSED):
+                why = f"{reason} while paused"
+                self._finish_operation(op, (Outcome.CANCELLED, why))
+                return True, f"ended ({why})"
+            if seg is not None:
+                return False, f"already ended ({seg.outcome.value}); its final result follows"
+            if quick:
+                op.execution.estop(reason)
+                return True, "quick stop commanded"
+            op.execution.cancel(reason)
+            return True, "controlled stop requested"
+
     def _stop_operation(self, op: Operation, reason: str) -> None:
-        """End a running or paused operation: a controlled stop (or, paused, just the end)."""
-        if op.paused:
-            self._finish_operation(op, (Outcome.CANCELLED, reason))
-            return
-        op.execution.cancel(reason)
-        op.execution.wait(15.0)
-        self._finish_operation(op)
-        if op.result is None:  # it paused instead (its pause ramp came before the cancel)
-            self._finish_operation(op, (Outcome.CANCELLED, reason))
+        """End a running or paused operation and wait for it: a controlled stop."""
+        self._end_operation(op, reason)
+        if op.result is None:
+            op.execution.wait(15.0)
+            self._finish_operation(op)
+        if op.result is None:  # it paused instead (its pause ramp ended before the cancel)
+            self._end_operation(op, reason)
 
     def _enter_pause(self, op: Operation, res: ExecutionResult) -> None:
-        """The segment's pause ramp has brought the arm to rest on the path: hold, PAUSED."""
+        """The segment's pause ramp has brought the arm to rest on the path: hold, PAUSED.
+
+        All of it under the service lock, so that a cancel, an estop or a resume on another
+        thread sees either the running segment or the paused operation, never half of each.
+        """
         with self._lock:
-            if op.result is not None or op.paused:
+            if op.result is not None or op.paused or op.execution.result is not res:
                 return
             seg = op.segment
             k = res.stop_from_index if res.stop_from_index is not None else len(seg.t_s) - 1
             tau, q_hold = op.shell.stop_point(seg, k)
             op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
             op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
-        op.shell.end_motion()  # the supervisor's idle watch guards the hold
-        freeze = getattr(self, "_freeze", None)
-        if freeze is not None:
-            freeze.__exit__(None, None, None)
-            self._freeze = None
-        self._journal(
-            "operation_paused",
-            operation_id=op.operation_id,
-            reason=res.reason,
-            progress=op.progress,
-            trajectory_time_s=tau,
-            hold_joints_rad=[float(v) for v in q_hold],
-        )
-        if op.recorder is not None:
-            op.recorder.log_operating_state(
-                time.monotonic() - op.started_s, "paused", f"{res.reason} at t={tau:.2f} s"
-            )
-        self._set_state(
-            OperatingState.PAUSED,
-            f"operation {op.operation_id} paused at {100 * op.progress:.0f} %, holding on "
-            "the path; send resume or cancel",
-        )
-        self._put(
-            f"{self.prefix}/operation/{op.operation_id}",
-            api.OperationUpdate(
+            op.shell.end_motion()  # the supervisor's idle watch guards the hold
+            freeze = getattr(self, "_freeze", None)
+            if freeze is not None:
+                freeze.__exit__(None, None, None)
+                self._freeze = None
+            self._journal(
+                "operation_paused",
                 operation_id=op.operation_id,
-                phase="paused",
-                progress=op.progress,
-                t_s=time.monotonic(),
                 reason=res.reason,
-            ),
-        )
+                progress=op.progress,
+                trajectory_time_s=tau,
+                hold_joints_rad=[float(v) for v in q_hold],
+            )
+            if op.recorder is not None:
+                op.recorder.log_operating_state(
+                    time.monotonic() - op.started_s, "paused", f"{res.reason} at t={tau:.2f} s"
+                )
+            self._set_state(
+                OperatingState.PAUSED,
+                f"operation {op.operation_id} paused at {100 * op.progress:.0f} %, holding on "
+                "the path; send resume or cancel",
+            )
+            self._put(
+                f"{self.prefix}/operation/{op.operation_id}",
+                api.OperationUpdate(
+                    operation_id=op.operation_id,
+                    phase="paused",
+                    progress=op.progress,
+                    t_s=time.monotonic(),
+                    reason=res.reason,
+                ),
+            )
+
+    def _still_paused(self, op: Operation) -> bool:
+        """Re-read under the lock: a cancel, an estop or a trip may have ended it."""
+        return self._operation is op and op.result is None and op.paused
 
     def resume(self) -> api.CommandResponse | api.ErrorReply:
         """Continue a paused operation along the rest of its path, re-timed from rest.
@@ -1026,11 +1050,9 @@ class SaroaService:
         if op is None or op.result is not None or not op.paused:
             return self._cmd(False, "no operation is paused")
         shell = op.shell
-        if shell.monitor.latched:
-            cause = shell.monitor.cause
-            return self._cmd(
-                False, f"safety latched: {cause.reason if cause else ''}; cancel, then reset"
-            )
+        latched = _latch_reason(shell)
+        if latched is not None:
+            return self._cmd(False, latched)
         m = current_state(self.rig)
         if not m.ok:
             return api.ErrorReply(error="state_stale", message=f"resume: {m.reason}")
@@ -1051,16 +1073,25 @@ class SaroaService:
         assert self.worker is not None
         plan = self.worker.submit_resume(job).result(timeout=60.0)
         if plan.status is ResumeStatus.AT_GOAL:
-            self._finish_operation(op, (Outcome.SUCCEEDED, f"resumed at the goal: {plan.reason}"))
+            with self._lock:
+                if not self._still_paused(op):
+                    return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
+                self._finish_operation(op, (Outcome.SUCCEEDED, f"at the goal: {plan.reason}"))
             return self._cmd(True, f"operation {op.operation_id}: {plan.reason}")
         if not plan.ok or plan.trajectory is None:
             return self._cmd(False, f"resume: {plan.reason}; still paused")
         traj = plan.trajectory
         drv = self.rig.driver
-        with self._lock:  # a cancel or estop may have ended it meanwhile
-            if op.result is not None or not op.paused or self._operation is not op:
+        with self._lock:  # a cancel, an estop or a trip may have ended it meanwhile
+            if not self._still_paused(op):
                 return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
-            pre = shell.preflight(traj, drv.read_state().q_rad, time.monotonic())
+            latched = _latch_reason(shell)
+            if latched is not None:
+                return self._cmd(False, latched)
+            m = drv.read_state()
+            if not m.ok:
+                return api.ErrorReply(error="state_stale", message=f"resume: {m.reason}")
+            pre = shell.preflight(traj, m.q_rad, time.monotonic())
             if not pre.ok:
                 return self._cmd(False, f"resume preflight: {pre.reason}; still paused")
             op.execution = Execution(
@@ -1110,10 +1141,11 @@ class SaroaService:
         instead: a paused operation cancelled, or resumed at the goal, or tripped while
         paused). A segment that ended PAUSED does not close it: it pauses."""
         normal: SafetyShell | None = None
-        res = op.execution.result
-        if res is not None and res.outcome is Outcome.PAUSED and end is None:
-            self._enter_pause(op, res)
-            return
+        with self._lock:
+            res = op.execution.result
+            if res is not None and res.outcome is Outcome.PAUSED and end is None:
+                self._enter_pause(op, res)
+                return
         with self._lock:  # once, from whichever thread sees the end first
             if op.result is not None:
                 return
@@ -1261,6 +1293,14 @@ class SaroaService:
             if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
                 self.rig.driver.quick_stop()
                 self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")
+
+
+def _latch_reason(shell: SafetyShell) -> str | None:
+    """Why a resume is refused when the monitor is latched; None when it is not."""
+    if not shell.monitor.latched:
+        return None
+    cause = shell.monitor.cause
+    return f"safety latched: {cause.reason if cause else ''}; cancel, then reset"
 
 
 CURRENT_STATE_WAIT_S = 1.0  # MoveIt's CurrentStateMonitor default wait for a recent state

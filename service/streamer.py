@@ -353,11 +353,21 @@ class Execution:
             elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
                 self._stop_kind = Outcome.PAUSED if request == "pause" else Outcome.CANCELLED
+            elif request == "cancel" and self._stop_kind is Outcome.PAUSED:
+                # cancelled while its pause ramp runs: the same ramp, but it ends the run
+                self._stop_kind = Outcome.CANCELLED
+                if self._trip is not None:
+                    self._trip = (
+                        self._trip[0],
+                        GuardDecision(GuardAction.CONTROLLED_STOP, True, reason),
+                    )
         if fb.action is GuardAction.QUICK_STOP:
             self._quick_stop(fb, i, measured, t_plan, now_s, late)
             return
         if fb.action is GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
             self._begin_ramp(fb, i)
+        elif fb.action is GuardAction.CONTROLLED_STOP:
+            self._safety_during_stop(fb, i)
 
         sp, kind = self._next_setpoint()
         if sp is not None:
@@ -376,6 +386,8 @@ class Execution:
                 self._counts["ramp"] += 1
             if dec.action is GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 self._begin_ramp(dec, i)
+            elif dec.action is GuardAction.CONTROLLED_STOP:
+                self._safety_during_stop(dec, i)
         self.log.add(t_plan, now_s, late, sp, measured.q_rad, kind)
         if self.on_cycle is not None:
             self.on_cycle(i, now_s, sp, measured)
@@ -420,6 +432,14 @@ class Execution:
         self.phase = Phase.STOP_RAMP
         if self._stop_kind is None:
             self._stop_kind = Outcome.STOPPED_BY_SAFETY
+
+    def _safety_during_stop(self, dec: GuardDecision, i: int) -> None:
+        """The monitor asks for a controlled stop while one (a cancel's or a pause's) is
+        already ramping: the same ramp goes on, but the run ends stopped by safety, for the
+        monitor's reason, not as the request's cancel or pause."""
+        if self._stop_kind in (Outcome.CANCELLED, Outcome.PAUSED):
+            self._stop_kind = Outcome.STOPPED_BY_SAFETY
+            self._trip = (i, dec)
 
     def _quick_stop(
         self,

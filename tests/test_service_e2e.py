@@ -331,7 +331,7 @@ def test_cancel_while_paused_ends_the_operation_cancelled(client) -> None:  # ty
     assert r.ok and "cancelled" in r.reason, r.reason
     assert done.wait(10)
     expect(updates[-1], "cancelled")
-    assert updates[-1].reason == "cancelled while paused"
+    assert updates[-1].reason == "cancelled by request while paused"
     assert updates[-1].metrics is not None and updates[-1].metrics["segments"] == 1
     assert client.state().operating_state == "ENABLED"
     assert not client.command("resume").ok  # nothing is paused any more

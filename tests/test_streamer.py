@@ -182,3 +182,31 @@ def test_a_rejected_setpoint_quick_stops_before_it_is_sent() -> None:
     r = ex.result
     assert r is not None and r.outcome is Outcome.STOPPED_BY_SAFETY
     assert len(drv.sent) == 7 and r.rejected_setpoints == 1 and drv.quick_stops == 1
+
+
+def test_cancel_during_a_pause_ramp_ends_the_run_cancelled() -> None:
+    ex, drv, _ = start(n_ramp=8)
+    cycles(ex, drv, 10)
+    assert ex.pause()
+    cycles(ex, drv, 3)  # ramping down
+    ex.cancel("never mind")
+    run_to_end(ex, drv)
+    r = ex.result
+    assert r is not None and r.outcome is Outcome.CANCELLED and r.reason == "never mind"
+    assert r.stop_ramp_setpoints == 8 and drv.quick_stops == 0  # the same ramp, to its end
+
+
+def test_a_monitor_controlled_stop_in_a_pause_ramp_is_stopped_by_safety() -> None:
+    """A SOFT finding (e.g. tip speed) while a pause or cancel ramps down: the ramp goes on,
+    but the run is the monitor's stop, with the monitor's reason."""
+    for request in ("pause", "cancel"):
+        g = ScriptedGuard()
+        soft = GuardDecision(GuardAction.CONTROLLED_STOP, True, "tip speed 21 mm/s > 20 mm/s")
+        g.feedback[13] = soft
+        ex, drv, _ = start(g, n_ramp=8)
+        cycles(ex, drv, 10)
+        getattr(ex, request)()
+        run_to_end(ex, drv)
+        r = ex.result
+        assert r is not None and r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
+        assert r.reason == soft.reason and r.trip_cycle == 13 and drv.quick_stops == 0
