@@ -311,22 +311,29 @@ def _eberly_root(
 ) -> FloatArray:
     """Root of ``sum((rz_i / (s + r_i))^2) = 1`` in ``[lo, hi]`` per row (Eberly's ``F``).
 
-    Newton from the bracket's left end (``F(lo) >= 0``; ``F`` is convex and decreasing, so
-    the steps approach the root from the left, never overshooting), bisection whenever a
-    step leaves the bracket. A step that lands *on* a bracket end is a converged one, not a
-    failed one: counting it as outside sent converged rows back to bisection, and every
-    call ran about 50 iterations (now 8-12, and a tenth of the residual error).
+    Newton on ``H(s) = (F(s) + 1)^(-1/2) - 1`` (same root, increasing): near the poles
+    ``s = -r_i``, where ``F`` blows up, ``H`` is nearly linear (``(s + r_2) / |rz_2| - 1``
+    when one term dominates), so Newton does not crawl as it does on ``F`` from a point
+    deep inside (two equal short axes were the slow case: over 20 iterations). It starts
+    at the bracket's left end and falls back to bisection whenever a step leaves the
+    bracket; a step that lands *on* a bracket end is a converged one (counting it as outside
+    once sent converged rows back to bisection: about 50 iterations per call). Now at most
+    about a dozen.
     """
     s = lo.copy()
     for _ in range(iterations):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inv = 1.0 / (s[:, None] + r)
+            ratio = rz * inv
+            q = np.einsum("ni,ni->n", ratio, ratio)  # F + 1
+            dq = -2.0 * np.einsum("ni,ni->n", ratio * ratio, inv)  # F'
+            root_q = np.sqrt(q)
+            h = 1.0 / root_q - 1.0
+            dh = -0.5 * dq / (q * root_q)
+        lo = np.where(h < 0.0, s, lo)
+        hi = np.where(h < 0.0, hi, s)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = rz / (s[:, None] + r)
-            f = np.einsum("ni,ni->n", ratio, ratio) - 1.0
-            df = -2.0 * np.einsum("ni,ni->n", ratio, ratio / (s[:, None] + r))
-        lo = np.where(f > 0.0, s, lo)
-        hi = np.where(f > 0.0, hi, s)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            newton = s - f / df
+            newton = s - h / dh
         inside = (newton >= lo) & (newton <= hi) & np.isfinite(newton)
         s_next = np.where(inside, newton, 0.5 * (lo + hi))
         done = bool(np.all(np.abs(s_next - s) <= 1e-14 * (1.0 + np.abs(s))))

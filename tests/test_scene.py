@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from planning.scene import (
@@ -190,15 +190,16 @@ def test_analytic_scene_file_round_trip(tmp_path) -> None:
 
 
 @settings(max_examples=60, deadline=None)
+@example(radii=(5.0, 5.0, 6.0), scale=0.25, seed=2058)  # CI: two equal axes, deep inside
 @given(
     radii=st.tuples(*(st.floats(5.0, 200.0) for _ in range(3))),
-    scale=st.floats(0.05, 20.0),
+    scale=st.floats(0.02, 20.0),
     seed=st.integers(0, 2**16),
 )
 def test_the_ellipsoid_root_converges_fast_to_a_closest_point(
     radii: tuple[float, float, float], scale: float, seed: int
 ) -> None:
-    """Eberly's root within 20 iterations (a Newton step landing on a bracket end once sent
+    """Eberly's root within 16 iterations (a Newton step landing on a bracket end once sent
     converged rows back to bisection: every call ran about 50, and stopped early it was
     not converged), and the closest point it gives is on the surface and along the surface
     normal from the query point."""
@@ -216,7 +217,7 @@ def test_the_ellipsoid_root_converges_fast_to_a_closest_point(
     rz = r * z
     lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
     hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
-    s = scene_mod._eberly_root(rz, r, lo, hi, 20)  # at most 20 iterations
+    s = scene_mod._eberly_root(rz, r, lo, hi, 16)  # at most 16 iterations
     x = r * y / (s[:, None] + r)  # the closest point, first octant
     on_surface = np.einsum("ni,ni->n", x / e, x / e)
     assert np.allclose(on_surface, 1.0, atol=1e-9)
