@@ -651,6 +651,8 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
             time.sleep(1.5)
             children = _children(proc.pid)
             assert children, "the planning process"
+            snap = c.state()  # still moving (a host stall may have stopped it: say why)
+            assert snap.operating_state == "BUSY", f"{snap.operating_state}: {snap.reason}"
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
             wait_for(lambda: not c.alive(), 10)  # the liveliness token went with it
@@ -665,7 +667,10 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
     assert "operation_start" in types and types[0] == "startup"
     started = [r for r in scan.records if r["type"] == "operation_start"]
     finished = {r.get("operation_id") for r in scan.records if r["type"] == "operation_result"}
-    assert started[-1]["operation_id"] not in finished  # it died mid-motion: no result record
+    # it died mid-motion: no result record
+    assert started[-1]["operation_id"] not in finished, [
+        r for r in scan.records if r["type"] == "operation_result"
+    ]
     proc2 = _serve(cfg, log)
     try:
         with connect_when_up(endpoint) as c:
