@@ -492,10 +492,13 @@ class OperationRecorder:
         q_rad: ArrayLike,
         qd_rad_s: ArrayLike,
         qdd_rad_s2: ArrayLike,
+        *,
+        entity: str = "trajectory",
     ) -> None:
         """The timed trajectory as columns on ``op_time``: ``t_s`` (K,) seconds from the
         operation start; ``q_rad`` (K, 5) rad, ``qd_rad_s`` (K, 5) rad/s, ``qdd_rad_s2``
-        (K, 5) rad/s^2, all five joints.
+        (K, 5) rad/s^2, all five joints. ``entity``: where (a resumed segment's trajectory
+        goes under ``trajectory/segment_<n>``, beside the plan's).
         """
         with self._lock:
             if not self.enabled:
@@ -504,18 +507,18 @@ class OperationRecorder:
                 t = np.asarray(t_s, dtype=np.float64).reshape(-1)
                 k = t.shape[0]
                 cols = {
-                    "trajectory/q_rad": _joint_rows("q_rad", q_rad, k),
-                    "trajectory/qd_rad_s": _joint_rows("qd_rad_s", qd_rad_s, k),
-                    "trajectory/qdd_rad_s2": _joint_rows("qdd_rad_s2", qdd_rad_s2, k),
+                    f"{entity}/q_rad": _joint_rows("q_rad", q_rad, k),
+                    f"{entity}/qd_rad_s": _joint_rows("qd_rad_s", qd_rad_s, k),
+                    f"{entity}/qdd_rad_s2": _joint_rows("qdd_rad_s2", qdd_rad_s2, k),
                 }
                 if k == 0:
                     return
                 self._extend_range(float(t.min()), float(t.max()))
                 time_col = rr.TimeColumn(TIMELINE, duration=t)
                 assert self._stream is not None
-                for entity, values in cols.items():
+                for path, values in cols.items():
                     self._stream.send_columns(
-                        entity,
+                        path,
                         indexes=[time_col],
                         columns=rr.Scalars.columns(scalars=values),
                         strict=self.strict,

@@ -1113,8 +1113,14 @@ class SaroaService:
                 reason=plan.reason,
             )
             if op.recorder is not None:
-                op.recorder.log_operating_state(
-                    time.monotonic() - op.started_s, "resumed", plan.reason
+                t_op = time.monotonic() - op.started_s
+                op.recorder.log_operating_state(t_op, "resumed", plan.reason)
+                op.recorder.log_trajectory(  # where the rest of the path now runs, in time
+                    traj.t_s + t_op,
+                    traj.q_rad,
+                    traj.qd_rad_s,
+                    traj.qdd_rad_s2,
+                    entity=f"trajectory/segment_{op.segments}",
                 )
             self._freeze = gc_frozen(thaw=False)
             self._freeze.__enter__()

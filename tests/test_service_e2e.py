@@ -310,6 +310,14 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     prog = [u.progress for u in updates]
     assert prog == sorted(prog), prog  # progress never goes back across the pause
     assert [u.phase for u in updates].count("resumed") == 1
+    # the recording holds the plan's trajectory and the resumed segment's, for replay
+    from service.recording import check_recording
+
+    summary = check_recording(final.metrics["recording"])
+    assert summary.ok, summary.reason
+    assert {"trajectory/q_rad", "trajectory/segment_2/q_rad"} <= set(summary.entity_paths), (
+        summary.entity_paths
+    )
     # at the plan's goal, by the simulated arm's own account
     assert accepted and accepted[0].plan is not None
     goal_q = accepted[0].plan.path[-1].joints_rad
