@@ -345,6 +345,20 @@ def test_cancel_while_paused_ends_the_operation_cancelled(client) -> None:  # ty
     assert not client.command("resume").ok  # nothing is paused any more
 
 
+def test_a_preempting_execute_ends_the_paused_operation_then_runs(client) -> None:  # type: ignore[no-untyped-def]
+    updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
+    _progressed(client, updates, 0.1)
+    assert client.command("pause").ok
+    wait_state(client, "PAUSED", 10.0)
+    resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0]), preempt=True))
+    assert resp.accepted, resp.reason
+    expect(final, "succeeded")
+    assert done.wait(10)
+    expect(updates[-1], "cancelled")
+    assert updates[-1].reason == "preempted by a new request while paused"
+    assert client.state().operating_state == "ENABLED"
+
+
 def test_a_fault_while_paused_stops_the_operation_by_safety(own_service) -> None:  # type: ignore[no-untyped-def]
     svc, client = own_service
     assert svc.rig is not None and svc.rig.sim is not None
