@@ -998,7 +998,12 @@ class SaroaService:
                 return
             seg = op.segment
             k = res.stop_from_index if res.stop_from_index is not None else len(seg.t_s) - 1
-            tau, q_hold = op.shell.stop_point(seg, k)
+            try:
+                tau, q_hold = op.shell.stop_point(seg, k)
+            except RuntimeError as exc:  # no resume without the rest point: end it
+                why = f"paused, but its rest point on the path is unknown ({exc})"
+                self._finish_operation(op, (Outcome.FAILED, why))
+                return
             op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
             op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
             op.shell.end_motion()  # the supervisor's idle watch guards the hold
