@@ -74,6 +74,10 @@ LOG = logging.getLogger("saroa.service")
 HOME_TIP_MM = (810.0, 0.0, -360.0)
 
 
+AT_GOAL_TOLERANCE_RAD = 0.005
+"""A paused operation with nothing left to move succeeds on resume only with every joint
+this close to the goal (the streamer's settle tolerance)."""
+
 CLOSED_RECORDERS_MAX = 4096
 """Closed recordings kept alive while the drives are enabled (a few kB each)."""
 
@@ -1078,6 +1082,14 @@ class SaroaService:
         assert self.worker is not None
         plan = self.worker.submit_resume(job).result(timeout=60.0)
         if plan.status is ResumeStatus.AT_GOAL:
+            goal_q = op.segment.q_rad[-1]
+            off_rad = float(np.max(np.abs(np.asarray(m.q_rad) - goal_q)))
+            if off_rad > AT_GOAL_TOLERANCE_RAD:  # the arm is not where the pause left it
+                return self._cmd(
+                    False,
+                    f"resume: paused at the goal, but the arm is {off_rad:.4f} rad from it "
+                    f"(> {AT_GOAL_TOLERANCE_RAD} rad); still paused",
+                )
             with self._lock:
                 if not self._still_paused(op):
                     return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
