@@ -46,6 +46,7 @@ from pydantic import BaseModel
 from drivers.base import MeasuredState
 from planning.kinematics import SaroaKinematics
 from planning.planner import PlanStatus
+from planning.realign import DONE_MM as REALIGN_DONE_MM
 from planning.realign import RealignStatus, plan_realignment
 from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
@@ -98,6 +99,10 @@ QUERYABLES = (
 
 class StateStale(RuntimeError):
     """A request needs the arm's measured state, and no valid one came in time."""
+
+
+class OffPivot(RuntimeError):
+    """A plan from the measured state, with the forceps axis off the trocar pivot."""
 
 
 class OperatingState(enum.Enum):
@@ -450,6 +455,8 @@ class SaroaService:
             return exc.reply
         except StateStale as exc:
             return api.ErrorReply(error="state_stale", message=str(exc))
+        except OffPivot as exc:
+            return api.ErrorReply(error="faulted", message=str(exc))
         except BadInput as exc:
             err = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
             return api.ErrorReply(error=err, message=str(exc))
@@ -708,7 +715,16 @@ class SaroaService:
                     f"{label}: no valid measured state within {CURRENT_STATE_WAIT_S:.1f} s "
                     f"({m.reason})"
                 )
-            return np.asarray(m.q_rad[:3], dtype=np.float64)
+            q = np.asarray(m.q_rad, dtype=np.float64)
+            off_mm = float(ctx.kin.pivot_error_mm(q[None, :])[0])
+            if off_mm > REALIGN_DONE_MM:
+                # a plan runs on the pivot constraint (q4, q5 = f, g of q1..q3): from a wrist
+                # off it, the first setpoint would jump the wrist onto it in one cycle
+                raise OffPivot(
+                    f"{label}: the measured arm is {off_mm:.3f} mm off the trocar pivot "
+                    f"(> {REALIGN_DONE_MM} mm; a quick stop leaves it so): send recover first"
+                )
+            return q[:3]
         if isinstance(target, api.TipTarget):
             try:
                 return np.asarray(ctx.kin.ik_one(np.asarray(target.tip_mm))[:3])
@@ -1344,12 +1360,25 @@ def current_state(rig: ArmRig, wait_s: float = CURRENT_STATE_WAIT_S) -> Measured
     return m
 
 
-def _wait_at_rest(rig: ArmRig, timeout_s: float) -> None:
+AT_REST_HOLD_S = 0.1
+"""The arm counts as at rest once its measured velocity has stayed under 1e-3 rad/s, every
+joint, for this long: one four-sample velocity estimate can read zero while a drive still
+settles after a quick stop (a reset 40 ms after one was accepted, and the next move's first
+setpoint then jumped 0.35 mm: a SOFT tip-speed trip)."""
+
+
+def _wait_at_rest(rig: ArmRig, timeout_s: float, hold_s: float = AT_REST_HOLD_S) -> None:
     t_end = time.monotonic() + timeout_s
+    since: float | None = None
     while time.monotonic() < t_end:
         m = rig.driver.read_state()
-        if m.qd_known and bool(np.all(np.abs(m.qd_rad_s) < 1e-3)):
-            return
+        now = time.monotonic()
+        if m.ok and m.qd_known and bool(np.all(np.abs(m.qd_rad_s) < 1e-3)):
+            since = now if since is None else since
+            if now - since >= hold_s:
+                return
+        else:
+            since = None
         time.sleep(0.01)
 
 

@@ -389,6 +389,38 @@ def test_estop_quick_stops_and_latches_until_reset(own_service) -> None:  # type
     reset_or_recover(client)
 
 
+def test_a_reset_right_after_a_quick_stop_waits_for_rest_and_the_next_move_runs(
+    own_service,
+) -> None:  # type: ignore[no-untyped-def]
+    """A reset sent the moment a quick stop mid-motion has ended the operation, then the next
+    move. The quick stop left the wrist off the pivot constraint; under the reset's 2 mm
+    limit the reset passes, and a plan from there would put its first setpoint back on the
+    constraint in one cycle (seen: a 0.35-0.7 mm jump, a SOFT tip-speed trip of 87-178
+    mm/s). So the plan is refused, naming the pivot error and recover; after recover the
+    move runs."""
+    _svc, client = own_service
+    updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
+    _progressed(client, updates, 0.2)
+    assert client.command("estop").ok
+    wait_for(lambda: any(u.phase == "final" for u in updates), 5.0)
+    reset_or_recover(client)  # the moment the operation has ended
+    req = api.ExecuteRequest(plan=goal(NEAR[1]))
+    try:
+        resp, final = client.execute_and_wait(req)
+    except ServiceError as exc:
+        # a reset passes with the pivot error under its hard limit; a plan from a wrist off
+        # the constraint would jump it onto it in one cycle, so it is refused: recover
+        assert exc.error == "faulted" and "off the trocar pivot" in exc.message, exc
+        assert "send recover" in exc.message
+        rresp, rfinal = client.recover_and_wait()
+        assert rresp.accepted, rresp.reason
+        expect(rfinal, "succeeded")
+        resp, final = client.execute_and_wait(req)
+    assert resp.accepted, resp.reason
+    expect(final, "succeeded")
+    assert done.wait(10)
+
+
 def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: ignore[no-untyped-def]
     svc, client = own_service
     events: list[bytes] = []

@@ -10,8 +10,10 @@ controlled way and exits 0. The sim's own report says where the arm ended.
 UML cannot keep 250 Hz here, so the service runs at 50 Hz (as the streaming HIL tests do),
 with the driver's feedback watchdog at 0.15 s (``[bus] feedback_timeout_s``; 50 ms is 2.5
 cycles there, and the guest's scheduler alone misses that while the planner runs);
-a run that the service stops for timing (a late cycle, stale feedback) on UML xfails with
-the reason, any other outcome is judged.
+a run that the service stops for timing (a late cycle, stale feedback) on UML is tried once
+more in the same boot, as an operator would (reset, or ``recover`` when the quick stop left
+the pivot, then execute again); if that one stops for timing too, the test xfails with the
+reason. Any other outcome, of either attempt, is judged.
 """
 
 from __future__ import annotations
@@ -58,11 +60,13 @@ enable_timeout_s = 10.0
 feedback_timeout_s = 0.15  # 7.5 cycles at 50 Hz: the guest's scheduling, not the arm
 """
 
+ATTEMPTS = 2  # a run the service stops for the guest's timing is tried once more
 CLIENT_PY = f"""
-import json, os, sys, time
+import json, os, re, sys, time
 from service import api
 from service.client import SaroaClient, ServiceError
 
+ATTEMPTS = {ATTEMPTS}
 out = {{}}
 t_end = time.monotonic() + 120
 while True:
@@ -80,13 +84,25 @@ out["state0"] = c.state().model_dump()
 out["enable"] = c.command("enable").model_dump()
 out["reset"] = c.command("reset").model_dump()
 req = api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm={GOAL_TIP_MM!r})))
-try:
-    resp, final = c.execute_and_wait(req, timeout_s=120.0)
-    out["execute"] = resp.model_dump()
-    out["final"] = final.model_dump() if final else None
-except ServiceError as exc:  # refused: the test judges the reason
-    out["execute"] = {{"accepted": False, "reason": f"{{exc.error}}: {{exc.message}}"}}
-    out["final"] = None
+timing = re.compile({TIMING_STOPS.pattern!r})
+out["attempts"] = []
+for attempt in range(ATTEMPTS):
+    try:
+        resp, final = c.execute_and_wait(req, timeout_s=120.0)
+        ex, fin = resp.model_dump(), (final.model_dump() if final else None)
+    except ServiceError as exc:  # refused: the test judges the reason
+        ex, fin = {{"accepted": False, "reason": f"{{exc.error}}: {{exc.message}}"}}, None
+    out["attempts"].append({{"execute": ex, "final": fin}})
+    done = ex["accepted"] and fin is not None and fin["result"] == "succeeded"
+    why = (fin or {{}}).get("reason") or ex["reason"] or ""
+    if done or not timing.search(why) or attempt == ATTEMPTS - 1:
+        break
+    # the guest stalled and the service stopped the arm, as it must: bring it back as an
+    # operator would (reset; realign first if the quick stop left the pivot), then again
+    time.sleep(1.0)  # as an operator would: after the stop has settled
+    if not c.command("reset").ok:
+        c.recover_and_wait(timeout_s=60.0)
+out["execute"], out["final"] = out["attempts"][-1]["execute"], out["attempts"][-1]["final"]
 out["state1"] = c.state().model_dump()
 c.close()
 print(json.dumps(out))
@@ -141,6 +157,11 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     kinds = [r["type"] for r in records]
     assert kinds[0] == "startup" and kinds[-1] == "shutdown", kinds
     ex, final = out["execute"], out["final"]
+    attempts = out["attempts"]
+    print(f"[service] attempts: {len(attempts)}")
+    for earlier in attempts[:-1]:  # tried again only after a timing stop of this guest
+        why = (earlier["final"] or {}).get("reason") or earlier["execute"]["reason"]
+        assert result.backend == "uml" and TIMING_STOPS.search(why), earlier
     if not ex["accepted"] or final is None or final["result"] != "succeeded":
         reason = (final or {}).get("reason") or ex["reason"]
         assert result.backend == "uml", reason
