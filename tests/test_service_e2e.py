@@ -93,6 +93,14 @@ def reset_or_recover(c: SaroaClient) -> None:
         resp, final = c.recover_and_wait()
         assert resp.accepted, resp.reason
         expect(final, "succeeded")
+    else:
+        # the reset passes under its 2 mm pivot limit, but a plan from the measured state
+        # needs the axis on the pivot (0.05 mm): realign if the stop left it off
+        resp, final = c.recover_and_wait()
+        if resp.accepted:
+            expect(final, "succeeded")
+        else:
+            assert "aligned" in resp.reason, resp.reason
     assert c.state().operating_state == "ENABLED"
 
 

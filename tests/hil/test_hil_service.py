@@ -42,7 +42,7 @@ SIM_READY = "sim arm: nodes"
 # (EMCY 0x8100), and no valid measured state for a whole second (``state_stale``)
 TIMING_STOPS = re.compile(
     r"feedback age [\d.]+ s > 0\.150 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
-    r"|last 0x8100|no valid measured state within 1\.0 s"
+    r"|feedback stale \(|last 0x8100|no valid measured state within 1\.0 s"
 )
 
 CONFIG = f"""
