@@ -28,7 +28,7 @@ from safety import checks
 from safety.config import SafetyLimits
 from safety.events import SafetyEvent, Severity
 from safety.monitor import Action, MonitorInputs, ResetResult, SafetyMonitor, Verdict
-from safety.stop_ramp import controlled_stop
+from safety.stop_ramp import StopRamp, controlled_stop
 from service.planning_job import PlanningContext
 from service.streamer import (
     KIND_RAMP,
@@ -65,6 +65,16 @@ def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyL
         deadline_warning_s=2 * control_period_s,
         deadline_overrun_max_s=max(4 * control_period_s, 0.030),
     )
+
+
+def _stop_ramp(traj: Trajectory, k: int) -> StopRamp:
+    """The controlled stop from trajectory index ``k`` under the trajectory's own limits;
+    raises RuntimeError with the reason if there is none."""
+    qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+    r = controlled_stop(traj, float(traj.t_s[min(k, len(traj.t_s) - 1)]), qdd_max)
+    if not r.ok:
+        raise RuntimeError(f"controlled stop ramp: {r.reason}")
+    return r
 
 
 TRIPS_KEPT = 256
@@ -268,14 +278,9 @@ class SafetyShell:
     # ------------------------------------------------------------------ ramp and reports
     def stop_ramp_for(self, traj: Trajectory) -> Callable[[int], FloatArray]:
         """The controlled-stop ramp from trajectory index ``k`` (rows after the current one)."""
-        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
 
         def ramp(k: int) -> FloatArray:
-            t_now = float(traj.t_s[min(k, len(traj.t_s) - 1)])
-            r = controlled_stop(traj, t_now, qdd_max)
-            if not r.ok:
-                raise RuntimeError(f"controlled stop ramp: {r.reason}")
-            return np.asarray(r.q_rad[1:])
+            return np.asarray(_stop_ramp(traj, k).q_rad[1:])
 
         return ramp
 
@@ -283,10 +288,7 @@ class SafetyShell:
         """Where the controlled stop from trajectory index ``k`` comes to rest: the
         trajectory time ``tau`` (s) on the path, and the ramp's last setpoint (5,) rad (the
         same ramp as :meth:`stop_ramp_for`'s, recomputed: it is a pure function)."""
-        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
-        r = controlled_stop(traj, float(traj.t_s[min(k, len(traj.t_s) - 1)]), qdd_max)
-        if not r.ok:
-            raise RuntimeError(f"controlled stop ramp: {r.reason}")
+        r = _stop_ramp(traj, k)
         return float(r.tau_s[-1]), np.asarray(r.q_rad[-1], dtype=np.float64)
 
     @property

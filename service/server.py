@@ -909,14 +909,7 @@ class SaroaService:
                 operation_id=op_id, phase="accepted", progress=0.0, t_s=time.monotonic()
             ),
         )
-        self._freeze: Any = gc_frozen(thaw=False)  # the start-up heap stays frozen
-        self._freeze.__enter__()
-        shell.begin_motion()
-        try:
-            execution.start()
-        except BaseException:
-            shell.end_motion()
-            raise
+        self._begin_segment(op)
         return api.ExecuteResponse(
             accepted=True,
             operation_id=op_id,
@@ -998,6 +991,26 @@ class SaroaService:
             op.execution.cancel(reason)
             return True, "controlled stop requested"
 
+    def _begin_segment(self, op: Operation) -> None:
+        """Stream the operation's current segment: the heap frozen (the start-up heap stays
+        frozen after), the streaming loop owning the monitor."""
+        self._freeze: Any = gc_frozen(thaw=False)
+        self._freeze.__enter__()
+        op.shell.begin_motion()
+        try:
+            op.execution.start()
+        except BaseException:
+            op.shell.end_motion()
+            raise
+
+    def _end_segment(self, op: Operation) -> None:
+        """The segment's loop is done: the monitor back to the idle watch, the freeze ended."""
+        op.shell.end_motion()
+        freeze = getattr(self, "_freeze", None)
+        if freeze is not None:
+            freeze.__exit__(None, None, None)
+            self._freeze = None
+
     def _stop_operation(self, op: Operation, reason: str) -> None:
         """End a running or paused operation and wait for it: a controlled stop."""
         self._end_operation(op, reason)
@@ -1026,11 +1039,7 @@ class SaroaService:
                 return
             op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
             op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
-            op.shell.end_motion()  # the supervisor's idle watch guards the hold
-            freeze = getattr(self, "_freeze", None)
-            if freeze is not None:
-                freeze.__exit__(None, None, None)
-                self._freeze = None
+            self._end_segment(op)  # the supervisor's idle watch guards the hold
             self._journal(
                 "operation_paused",
                 operation_id=op.operation_id,
@@ -1155,14 +1164,7 @@ class SaroaService:
                     traj.qdd_rad_s2,
                     entity=f"trajectory/segment_{op.segments}",
                 )
-            self._freeze = gc_frozen(thaw=False)
-            self._freeze.__enter__()
-            shell.begin_motion()
-            try:
-                op.execution.start()
-            except BaseException:
-                shell.end_motion()
-                raise
+            self._begin_segment(op)
         self._put(
             f"{self.prefix}/operation/{op.operation_id}",
             api.OperationUpdate(
@@ -1199,11 +1201,7 @@ class SaroaService:
                 normal = self._make_shell(op.plan.ctx)
                 self._shell = normal
             op.result = res
-        op.shell.end_motion()
-        freeze = getattr(self, "_freeze", None)
-        if freeze is not None:
-            freeze.__exit__(None, None, None)
-            self._freeze = None
+        self._end_segment(op)
         first = op.shell.first_trip(op.trips_from)  # this operation's, not an earlier one's
         trip = first.to_json() if first is not None else None
         summary = res.summary(op.segment.q_rad)
