@@ -62,6 +62,9 @@ LOG = logging.getLogger(__name__)
 # --- configuration ---------------------------------------------------------------------------
 
 CLASSICAL_CAN_MAX_BITRATE_BPS = 1_000_000
+BACKLOG_MAX = 256
+"""Frames the receive thread takes off the socket at once after a kernel SYNC echo (about 20
+cycles of this bus's traffic); see ``CanopenArmDriver.on_frames``."""
 """Classical CAN (ISO 11898-1/-2) signals at up to 1 Mbit/s; CiA 301's bit-timing table
 ends there too. A higher figure would make the bus-load check pass for a load the wire
 cannot carry."""
@@ -667,6 +670,13 @@ class DriveTracker:
         )
 
 
+def _is_sync(msg: can.Message) -> bool:
+    """A SYNC frame (COB-ID 0x080, standard data frame)."""
+    return msg.arbitration_id == cia402.SYNC_COB_ID and not (
+        msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+    )
+
+
 def _age(now_s: float, t_s: float | None) -> float:
     return math.inf if t_s is None else max(0.0, now_s - t_s)
 
@@ -733,6 +743,9 @@ class CanopenArmDriver(ArmDriver):
         self._watchdog_reason = ""
         self._cycle_hook: Callable[[float], None] | None = None
         self.hook_errors = 0
+        self.syncs_skipped = 0
+        """Kernel SYNC echoes whose cycle was skipped because a newer one was already queued
+        (the receive thread was late; ``on_frames``)."""
         self._tracker = DriveTracker(
             self.config.node_ids,
             self.config.scales,
@@ -1065,7 +1078,47 @@ class CanopenArmDriver(ArmDriver):
                 if self._rx_stop.wait(0.01):
                     return
                 continue
-            if msg is not None:
+            if msg is None:
+                continue
+            if self._sync_source.kernel_timed and _is_sync(msg):
+                self.on_frames(self._backlog(msg))
+            else:
+                self.on_message(msg)
+
+    def _backlog(self, first: can.Message) -> list[can.Message]:
+        """``first`` and every frame already queued behind it (at most ``BACKLOG_MAX``)."""
+        frames = [first]
+        while len(frames) < BACKLOG_MAX:
+            try:
+                msg = self._bus.recv(timeout=0.0)
+            except Exception as exc:
+                self._tracker.record_rx_error(exc)
+                break
+            if msg is None:
+                break
+            frames.append(msg)
+        return frames
+
+    def on_frames(self, frames: Sequence[can.Message]) -> None:
+        """Handle a batch of received frames in order, with one cycle for the batch's SYNCs.
+
+        A backlog of kernel SYNC echoes means this thread was late (a stall of the host).
+        Running one cycle per queued echo would send their setpoints back to back between
+        two SYNCs; the drives latch only the last, so the demand would jump several periods
+        at once and the arm would fall behind it (a following error made by the host). So,
+        as the thread SYNC source does, a missed cycle is skipped, not caught up: the earlier
+        echoes only count as SYNCs (the feedback bookkeeping stays one sample per SYNC), the
+        newest runs the cycle, and the streamer sees the lateness. Never raises.
+        """
+        last = max(
+            (i for i, m in enumerate(frames) if _is_sync(m)),
+            default=-1,
+        )
+        for i, msg in enumerate(frames):
+            if i < last and _is_sync(msg):
+                self._tracker.note_sync(self.clock.monotonic())
+                self.syncs_skipped += 1
+            else:
                 self.on_message(msg)
 
     def on_message(self, msg: can.Message) -> None:

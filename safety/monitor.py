@@ -93,6 +93,10 @@ __all__ = [
 ]
 
 HISTORY_MAX = 256
+"""Trips kept in :attr:`SafetyMonitor.trips` (oldest dropped first)."""
+TIME_EPS_S = 1e-6
+"""Durations within this of a timeout count as reaching it (times are sums of float periods:
+three 4 ms periods after t = 10 s can come out a few ns short of 12 ms)."""
 
 # lower rank = closer to the root; checks not listed rank last, in their listed order
 CAUSE_RANK: dict[Check, int] = {
@@ -113,9 +117,6 @@ def root_cause(findings: Sequence[SafetyEvent]) -> SafetyEvent:
     """The finding of ``findings`` (non-empty, one severity) that caused the others: the
     lowest :data:`CAUSE_RANK`, ties to the first listed."""
     return min(findings, key=lambda e: CAUSE_RANK.get(e.check, _RANK_LAST))
-
-
-"""Trips kept in :attr:`SafetyMonitor.trips` (oldest dropped first)."""
 
 
 class MonitorState(enum.Enum):
@@ -403,7 +404,7 @@ class SafetyMonitor:
             if since is None:
                 since = self._fe_since[j] = t_s
             lasted = t_s - since
-            if e.severity is not Severity.HARD and lasted >= timeout:
+            if e.severity is not Severity.HARD and lasted >= timeout - TIME_EPS_S:
                 out.append(
                     SafetyEvent(
                         Check.FOLLOWING_ERROR,

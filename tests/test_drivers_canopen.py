@@ -4,9 +4,10 @@ input validation, the receive path's robustness, shutdown, and bus errors."""
 from __future__ import annotations
 
 import math
+import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import numpy as np
@@ -27,6 +28,8 @@ from drivers.canopen_driver import (
     DriveTracker,
     Expectation,
     KernelSyncSource,
+    Lifecycle,
+    SyncSource,
     ThreadSyncSource,
     default_sync_source,
     interpolation_period,
@@ -350,4 +353,75 @@ def test_sync_source_strategy() -> None:
         n = len(calls)
         assert not src.alive and n >= 5
     finally:
+        bus.shutdown()
+
+
+class _EchoSync(SyncSource):
+    """Kernel-timed, but the test puts the SYNC echoes on the bus itself."""
+
+    kernel_timed = True
+
+    def start(self, bus: can.BusABC, period_s: float, cycle: Callable[[], None]) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    @property
+    def description(self) -> str:
+        return "SYNC echoes sent by the test"
+
+
+def test_backlog_of_kernel_sync_echoes_runs_one_cycle_not_a_burst() -> None:
+    """A receive thread that was late finds several SYNC echoes queued: it skips to the
+    newest (one cycle, one set of RPDOs) instead of sending a setpoint per missed SYNC back
+    to back (the drives would latch only the last: a demand jump of several periods). The
+    TPDOs in between still count one sample per SYNC, so the velocity stays right."""
+    ch = channel()
+    bus, peer = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    drv = CanopenArmDriver(bus, CanopenConfig(), sync_source=_EchoSync())
+    drv._lifecycle = Lifecycle.INACTIVE  # as after start(): SYNC echoes run cycles
+    release, entered = threading.Event(), threading.Event()
+    cycles: list[float] = []
+
+    def hook(now_s: float) -> None:
+        cycles.append(now_s)
+        entered.set()
+        release.wait(5.0)  # the first cycle stalls: the next frames queue up meanwhile
+
+    def sync() -> can.Message:
+        return can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+
+    def tpdo(rad: float) -> can.Message:
+        data = cia402.encode_tpdo1(SCALE.rad_to_counts(rad), 0x0637)
+        return can.Message(arbitration_id=0x181, data=data, is_extended_id=False)
+
+    rpdos: list[can.Message] = []
+    try:
+        drv.set_cycle_hook(hook)
+        peer.send(sync())
+        assert entered.wait(5.0)
+        step_rad = 0.001  # per 4 ms SYNC period: 0.25 rad/s
+        for i in range(4):  # four periods' traffic while the thread is stalled
+            peer.send(tpdo(i * step_rad))
+            peer.send(sync())
+        release.set()
+        deadline = time.monotonic() + 5.0
+        while len(cycles) < 2 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        time.sleep(0.05)  # any further (wrong) cycles would run now
+        while (msg := peer.recv(timeout=0.0)) is not None:
+            rpdos.append(msg)
+        assert len(cycles) == 2, cycles  # the stalled one, then one for the four queued
+        assert drv.syncs_skipped == 3
+        rpdo_ids = [m.arbitration_id for m in rpdos if 0x200 < m.arbitration_id < 0x280]
+        assert rpdo_ids == [0x201, 0x202, 0x203, 0x204, 0x205] * 2  # two cycles, not five
+        state = drv.read_state()
+        assert state.q_rad[0] == pytest.approx(3 * step_rad, abs=1.0 / SCALE.counts_per_rad)
+        assert state.qd_rad_s[0] == pytest.approx(0.25, rel=1e-3)
+    finally:
+        release.set()
+        drv._lifecycle = Lifecycle.UNCONFIGURED  # nothing to disable: no drives on this bus
+        drv.shutdown()
+        peer.shutdown()
         bus.shutdown()

@@ -3,7 +3,10 @@ order, and a motion owns the monitor while it runs."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 
 from safety.events import Check, Severity
 from safety.monitor import MonitorState
@@ -122,3 +125,32 @@ def test_the_trip_history_is_bounded_and_numbered_absolutely() -> None:
     # a number dropped long ago: the first kept trip after it (the startup latch is gone)
     assert shell.trips[0].check.value == "deadline"
     assert shell.first_trip(0) is shell.trips[0]
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 250.0, 500.0])
+def test_a_following_error_trips_after_three_periods_at_any_rate(rate_hz: float) -> None:
+    """0x6066's host mirror counts in periods (at least 12 ms): at 50 Hz a fixed 12 ms would
+    trip HARD on the second sample beyond the window, one period after the first."""
+    period_s = 1.0 / rate_hz
+    limits = timing_limits(period_s, 20.0)
+    assert limits.following_error_timeout_s == pytest.approx(max(3 * period_s, 0.012))
+    scene, kin = world("bladder")
+    q = np.asarray(kin.ik_one(np.asarray(scene.spec.default_start_mm)))
+    shell = SafetyShell(kin, scene, limits, t_s=10.0)
+    assert shell.reset(measured(q), drive_status(), 10.0).ok
+    commanded = q + np.array([0.0, 0.0, 0.0, 0.03, 0.0])  # 0.03 rad past q4's 0.02 window
+    t_s, checks = 10.0, 0
+    while True:
+        t_s += period_s
+        checks += 1
+        dec = shell.on_feedback(measured(q, t_s), drive_status(), commanded, t_s, 0.0)
+        hard = [e for e in dec.events if e.severity is Severity.HARD]
+        if hard:
+            break
+        assert checks < 20, dec.reason
+    assert hard[0].check is Check.FOLLOWING_ERROR and hard[0].joint == 3
+    # the first check starts the timer; the trip comes once it has lasted the timeout
+    assert (checks - 1) * period_s == pytest.approx(
+        math.ceil(limits.following_error_timeout_s / period_s - 1e-9) * period_s
+    )
+    assert checks - 1 >= 3
