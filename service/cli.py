@@ -208,6 +208,7 @@ def run(
             "planned_duration_s",
             "achieved_duration_s",
             "late_cycles",
+            "cycles_skipped",
             "trajectory_setpoints_after_trip",
             "stop_ramp_setpoints",
         ):

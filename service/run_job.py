@@ -411,6 +411,7 @@ def _run_on(
         "tracking_error_rms_rad": summary["tracking_error_rms_rad"],
         "period_jitter_s": summary["period_jitter_s"],
         "late_cycles": summary["late_cycles"],
+        "cycles_skipped": summary["cycles_skipped"],
         "frames_sent": counts.get("sync", 0) + counts.get("rpdo", 0) + counts.get("other", 0),
         "frames_received": counts.get("tpdo", 0)
         + counts.get("heartbeat", 0)

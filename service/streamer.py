@@ -188,6 +188,9 @@ class ExecutionResult:
     stop_from_index: int | None = None
     """The trajectory index the controlled-stop ramp started from (``ramp(index)``), if one
     ran: with the trajectory it gives where on the path the arm came to rest."""
+    cycles_skipped: int = 0
+    """SYNCs during this run whose cycle the driver skipped because a newer SYNC echo was
+    already queued (``CanopenArmDriver.syncs_skipped``; kernel SYNC only): host stalls."""
 
     def summary(self, q_traj_rad: FloatArray) -> dict[str, Any]:
         """Tracking error per joint, period jitter and late cycles, as plain data."""
@@ -223,12 +226,19 @@ class ExecutionResult:
                 "max": float(np.max(err)),
             },
             "late_cycles": int(np.sum(lg.lateness_s[:n] > 0.5 * self.control_period_s)),
+            "cycles_skipped": self.cycles_skipped,
             "trajectory_setpoints_sent": self.trajectory_setpoints_sent,
             "trajectory_setpoints_after_trip": self.trajectory_setpoints_after_trip,
             "stop_ramp_setpoints": self.stop_ramp_setpoints,
             "rejected_setpoints": self.rejected_setpoints,
             "trip_cycle": self.trip_cycle,
         }
+
+
+def _syncs_skipped(driver: object) -> int:
+    """The driver's count of skipped SYNC cycles (0 for drivers without a kernel SYNC)."""
+    n = getattr(driver, "syncs_skipped", 0)
+    return n if isinstance(n, int) else 0
 
 
 class Execution:
@@ -267,6 +277,7 @@ class Execution:
         self.k = 0
         self._t0: float | None = None
         self._first_sync: int | None = None
+        self._skipped0 = _syncs_skipped(driver)
         self._prev_cycle_s: float | None = None
         self._ramp: FloatArray | None = None
         self._ramp_i = 0
@@ -333,6 +344,7 @@ class Execution:
             source = getattr(self.driver, "sync_source", None)
             cycles = getattr(source, "cycles", None)
             self._first_sync = cycles if isinstance(cycles, int) else None
+            self._skipped0 = _syncs_skipped(self.driver)
         i = self.log.n
         t_plan = self._t0 + i * self.period_s
         # lateness against the previous cycle's start plus one period (the SYNC source runs
@@ -496,5 +508,6 @@ class Execution:
             trajectory_setpoints_sent=self._counts["traj"],
             rejected_setpoints=self._counts["rejected"],
             stop_from_index=self._stop_from,
+            cycles_skipped=_syncs_skipped(self.driver) - self._skipped0,
         )
         self._done.set()

@@ -159,6 +159,14 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     ex, final = out["execute"], out["final"]
     attempts = out["attempts"]
     print(f"[service] attempts: {len(attempts)}")
+    for a in attempts:
+        m = (a["final"] or {}).get("metrics") or {}
+        print(
+            f"[service] attempt: {(a['final'] or {}).get('result')} late_cycles="
+            f"{m.get('late_cycles')} cycles_skipped={m.get('cycles_skipped')} "
+            f"tracking_error_max_rad={m.get('tracking_error_max_rad')} "
+            f"reason={(a['final'] or {}).get('reason') or a['execute']['reason']}"
+        )
     for earlier in attempts[:-1]:  # tried again only after a timing stop of this guest
         why = (earlier["final"] or {}).get("reason") or earlier["execute"]["reason"]
         assert result.backend == "uml" and TIMING_STOPS.search(why), earlier
