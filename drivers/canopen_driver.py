@@ -62,12 +62,12 @@ LOG = logging.getLogger(__name__)
 # --- configuration ---------------------------------------------------------------------------
 
 CLASSICAL_CAN_MAX_BITRATE_BPS = 1_000_000
-BACKLOG_MAX = 256
-"""Frames the receive thread takes off the socket at once after a kernel SYNC echo (about 20
-cycles of this bus's traffic); see ``CanopenArmDriver.on_frames``."""
 """Classical CAN (ISO 11898-1/-2) signals at up to 1 Mbit/s; CiA 301's bit-timing table
 ends there too. A higher figure would make the bus-load check pass for a load the wire
 cannot carry."""
+BACKLOG_MAX = 256
+"""Frames the receive thread takes off the socket at once after a kernel SYNC echo (about 20
+cycles of this bus's traffic); see ``CanopenArmDriver.on_frames``."""
 
 
 @dataclass(frozen=True)
@@ -1110,14 +1110,12 @@ class CanopenArmDriver(ArmDriver):
         echoes only count as SYNCs (the feedback bookkeeping stays one sample per SYNC), the
         newest runs the cycle, and the streamer sees the lateness. Never raises.
         """
-        last = max(
-            (i for i, m in enumerate(frames) if _is_sync(m)),
-            default=-1,
-        )
+        last = max((i for i, m in enumerate(frames) if _is_sync(m)), default=-1)
         for i, msg in enumerate(frames):
             if i < last and _is_sync(msg):
-                self._tracker.note_sync(self.clock.monotonic())
-                self.syncs_skipped += 1
+                if self._lifecycle in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+                    self._tracker.note_sync(self.clock.monotonic())
+                    self.syncs_skipped += 1
             else:
                 self.on_message(msg)
 
