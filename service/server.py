@@ -64,7 +64,7 @@ from service.recording import OperationRecorder
 from service.run_job import gc_frozen, wait_for_feedback
 from service.safety_shell import SafetyShell
 from service.settings import ServiceSettings
-from service.streamer import Execution, ExecutionResult, Outcome
+from service.streamer import Execution, ExecutionResult, Outcome, merge_summaries
 from service.zenoh_edge import open_session
 
 FloatArray = NDArray[np.float64]
@@ -160,6 +160,8 @@ class Operation:
     done_fraction: float = 0.0
     """The operation's progress when the current segment started, 0..1."""
     segments: int = 1
+    segment_summaries: list[dict[str, Any]] = field(default_factory=list)
+    """The summaries of the segments that ended in a pause, oldest first."""
 
     @property
     def segment(self) -> Trajectory:
@@ -1039,6 +1041,7 @@ class SaroaService:
                 return
             op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
             op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
+            op.segment_summaries.append(res.summary(seg.q_rad))
             self._end_segment(op)  # the supervisor's idle watch guards the hold
             self._journal(
                 "operation_paused",
@@ -1204,7 +1207,10 @@ class SaroaService:
         self._end_segment(op)
         first = op.shell.first_trip(op.trips_from)  # this operation's, not an earlier one's
         trip = first.to_json() if first is not None else None
-        summary = res.summary(op.segment.q_rad)
+        parts = list(op.segment_summaries)
+        if not op.paused:  # the last segment ran to its end (a paused one is in already)
+            parts.append(res.summary(op.segment.q_rad))
+        summary = {**merge_summaries(parts), "outcome": res.outcome.value, "reason": res.reason}
         self._journal(
             "operation_result",
             operation_id=op.operation_id,

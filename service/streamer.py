@@ -20,8 +20,9 @@ commands CiA 402 quick stop. Nothing of the interrupted trajectory is sent after
 from __future__ import annotations
 
 import enum
+import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -233,6 +234,53 @@ class ExecutionResult:
             "rejected_setpoints": self.rejected_setpoints,
             "trip_cycle": self.trip_cycle,
         }
+
+
+SUMMED_KEYS = (
+    "cycles",
+    "achieved_duration_s",
+    "late_cycles",
+    "cycles_skipped",
+    "trajectory_setpoints_sent",
+    "trajectory_setpoints_after_trip",
+    "stop_ramp_setpoints",
+    "rejected_setpoints",
+)
+"""Summary figures that add up over the segments of one operation."""
+
+
+def merge_summaries(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One :meth:`ExecutionResult.summary` for an operation streamed in segments (paused,
+    then resumed), oldest first.
+
+    Counts and the streamed time (``achieved_duration_s``: the cycles' span, the holds while
+    paused excluded) add up; ``planned_duration_s`` is the plan's own (the first segment's);
+    the tracking error is the worst per joint, its RMS weighted by cycles; the period
+    jitter's percentiles are the worst segment's. ``outcome``, ``reason`` and ``trip_cycle``
+    (a cycle index within the last segment) are the last segment's. Raises ValueError on
+    no parts.
+    """
+    if not parts:
+        raise ValueError("merge_summaries: no segment summaries")
+    out = dict(parts[-1])
+    if len(parts) == 1:
+        return out
+    for key in SUMMED_KEYS:
+        out[key] = sum(p[key] for p in parts)
+    out["planned_duration_s"] = parts[0]["planned_duration_s"]
+    out["tracking_error_max_rad"] = [
+        max(col) for col in zip(*(p["tracking_error_max_rad"] for p in parts), strict=True)
+    ]
+    weights = [p["cycles"] for p in parts]
+    total = max(sum(weights), 1)
+    out["tracking_error_rms_rad"] = [
+        math.sqrt(sum(w * r * r for w, r in zip(weights, col, strict=True)) / total)
+        for col in zip(*(p["tracking_error_rms_rad"] for p in parts), strict=True)
+    ]
+    out["period_jitter_s"] = {
+        q: max(p["period_jitter_s"][q] for p in parts) for q in ("p50", "p99", "max")
+    }
+    return out
 
 
 def _syncs_skipped(driver: object) -> int:

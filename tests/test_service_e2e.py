@@ -335,6 +335,11 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     kinds = [r["type"] for r in mine]
     assert kinds.index("operation_paused") < kinds.index("operation_resumed")
     assert mine[-1]["type"] == "operation_result" and mine[-1]["result"] == "succeeded"
+    # the final figures count both segments: the pause ramp, and the samples before it
+    resumed = next(r for r in mine if r["type"] == "operation_resumed")
+    resumed_samples = round(resumed["duration_s"] * svc.settings.rate_hz) + 1
+    assert final.metrics["stop_ramp_setpoints"] > 0, final.metrics
+    assert final.metrics["trajectory_setpoints_sent"] > resumed_samples, final.metrics
     assert client.state().operating_state == "ENABLED"
 
 
@@ -349,6 +354,9 @@ def test_cancel_while_paused_ends_the_operation_cancelled(client) -> None:  # ty
     expect(updates[-1], "cancelled")
     assert updates[-1].reason == "cancelled by request while paused"
     assert updates[-1].metrics is not None and updates[-1].metrics["segments"] == 1
+    m = updates[-1].metrics  # the paused segment's figures, once (not twice)
+    assert m["stop_ramp_setpoints"] > 0 and m["outcome"] == "cancelled", m
+    assert m["trajectory_setpoints_sent"] + m["stop_ramp_setpoints"] <= m["cycles"], m
     assert client.state().operating_state == "ENABLED"
     assert not client.command("resume").ok  # nothing is paused any more
 

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pytest
 
 from drivers.base import MeasuredState
 from service.streamer import (
@@ -16,6 +17,7 @@ from service.streamer import (
     GuardAction,
     GuardDecision,
     Outcome,
+    merge_summaries,
 )
 from tests.test_safety_common import measured
 
@@ -210,3 +212,37 @@ def test_a_monitor_controlled_stop_in_a_pause_ramp_is_stopped_by_safety() -> Non
         r = ex.result
         assert r is not None and r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
         assert r.reason == soft.reason and r.trip_cycle == 13 and drv.quick_stops == 0
+
+
+def test_an_operation_in_segments_sums_its_segments_in_the_final_summary() -> None:
+    """Paused after 20 samples, then the whole trajectory again as the resumed segment: the
+    final figures count both segments (the pause ramp included), not the last alone."""
+    ex1, drv1, _ = start()
+    cycles(ex1, drv1, 20)
+    assert ex1.pause("hold on")
+    run_to_end(ex1, drv1)
+    ex2, drv2, _ = start()
+    run_to_end(ex2, drv2)
+    assert ex1.result is not None and ex2.result is not None
+    first, last = ex1.result.summary(Q), ex2.result.summary(Q)
+    merged = merge_summaries([first, last])
+    assert merged["outcome"] == "succeeded" and merged["reason"] == last["reason"]
+    assert merged["trajectory_setpoints_sent"] == 20 + K
+    assert merged["stop_ramp_setpoints"] == 5 and last["stop_ramp_setpoints"] == 0
+    assert merged["cycles"] == first["cycles"] + last["cycles"]
+    assert merged["achieved_duration_s"] == pytest.approx(
+        first["achieved_duration_s"] + last["achieved_duration_s"]
+    )
+    assert merged["planned_duration_s"] == first["planned_duration_s"]
+    key = "tracking_error_max_rad"
+    assert merged[key] == [max(a, b) for a, b in zip(first[key], last[key], strict=True)]
+    rms = zip(
+        merged["tracking_error_rms_rad"],
+        first["tracking_error_rms_rad"],
+        last["tracking_error_rms_rad"],
+        strict=True,
+    )
+    assert all(min(a, b) - 1e-12 <= r <= max(a, b) + 1e-12 for r, a, b in rms)
+    assert merge_summaries([last]) == last
+    with pytest.raises(ValueError, match="no segment summaries"):
+        merge_summaries([])

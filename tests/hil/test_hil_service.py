@@ -39,10 +39,14 @@ GOAL_TIP_MM = (795.0, 20.0, -365.0)  # a short move near it
 SIM_READY = "sim arm: nodes"
 # exactly the stops this slow guest causes: the driver's feedback watchdog (0.15 s on this
 # rig, as CONFIG sets it), a late cycle, stale feedback at the monitor, the drives' SYNC loss
-# (EMCY 0x8100), and no valid measured state for a whole second (``state_stale``)
+# (EMCY 0x8100), no valid measured state for a whole second (``state_stale``), and a drive's
+# heartbeat late past the monitor's 200 ms while the arm holds (no drive is silenced here:
+# the sim process was not scheduled; it answers queued SYNCs before its heartbeat timer runs,
+# so the host can see fresh feedback beside a 200 ms old heartbeat)
 TIMING_STOPS = re.compile(
     r"feedback age [\d.]+ s > 0\.150 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
     r"|feedback stale \(|last 0x8100|no valid measured state within 1\.0 s"
+    r"|heartbeat lost \(last \d+ ms ago, limit 200 ms\)"
 )
 
 CONFIG = f"""
