@@ -64,6 +64,9 @@ enable_timeout_s = 10.0
 feedback_timeout_s = 0.15  # 7.5 cycles at 50 Hz: the guest's scheduling, not the arm
 """
 
+# the realignment before the second attempt refused for the guest's timing: a timing stop,
+# or the drives' host-heartbeat consumer (EMCY 0x8130: no host heartbeat for 250 ms)
+RECOVERY_BLOCKED = re.compile(TIMING_STOPS.pattern + r"|last 0x8130")
 ATTEMPTS = 2  # a run the service stops for the guest's timing is tried once more
 CLIENT_PY = f"""
 import json, os, re, sys, time
@@ -104,8 +107,15 @@ for attempt in range(ATTEMPTS):
     # the guest stalled and the service stopped the arm, as it must: bring it back as an
     # operator would (reset; realign first if the quick stop left the pivot), then again
     time.sleep(1.0)  # as an operator would: after the stop has settled
-    if not c.command("reset").ok:
-        c.recover_and_wait(timeout_s=60.0)
+    reset = c.command("reset")  # refused while the axis is more than 2 mm off the pivot
+    # realign when the stop left the axis off the pivot (a plan from the measured state
+    # needs it within 0.05 mm, and a reset passes under 2 mm); refused when aligned
+    rec, rec_final = c.recover_and_wait(timeout_s=60.0)
+    out["attempts"][-1]["recovery"] = {{
+        "reset": reset.model_dump(),
+        "recover": rec.model_dump(exclude={{"plan"}}),
+        "final": rec_final.model_dump() if rec_final else None,
+    }}
 out["execute"], out["final"] = out["attempts"][-1]["execute"], out["attempts"][-1]["final"]
 out["state1"] = c.state().model_dump()
 c.close()
@@ -177,7 +187,18 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     if not ex["accepted"] or final is None or final["result"] != "succeeded":
         reason = (final or {}).get("reason") or ex["reason"]
         assert result.backend == "uml", reason
-        assert TIMING_STOPS.search(reason), (ex, final)
+        # the recovery between the attempts may itself have been stopped for timing (the
+        # drives' host-heartbeat consumer, EMCY 0x8130, while the guest starved the
+        # service): then the second attempt could not start from an aligned, reset arm
+        recovery = attempts[-2].get("recovery") if len(attempts) > 1 else None
+        blocked = [
+            r["reason"]
+            for r in ((recovery or {}).get("reset"), (recovery or {}).get("recover"))
+            if r is not None and not (r.get("ok") or r.get("accepted"))
+        ]
+        if not TIMING_STOPS.search(reason) and blocked and RECOVERY_BLOCKED.search(blocked[-1]):
+            pytest.xfail(f"the recovery after a timing stop was blocked for timing: {blocked}")
+        assert TIMING_STOPS.search(reason), (ex, final, recovery)
         pytest.xfail(f"user-mode Linux was too slow for {RATE_HZ} Hz here: {reason}")
     assert final["metrics"]["max_pivot_error_mm"] < 1.0, final["metrics"]
     assert out["state1"]["operating_state"] == "ENABLED", out["state1"]
