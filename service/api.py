@@ -132,11 +132,15 @@ class SafetyEventMsg(_Strict):
     reason: str
 
 
+UpdatePhase = Literal["accepted", "progress", "paused", "resumed", "final"]
+"""Where an operation is, in its ``operation/<id>`` updates."""
+
+
 class OperationUpdate(_Strict):
     """Published on ``operation/<id>``: progress, then the final result."""
 
     operation_id: str
-    phase: Literal["accepted", "progress", "paused", "resumed", "final"]
+    phase: UpdatePhase
     progress: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
     t_s: Finite
     result: Literal["succeeded", "cancelled", "stopped_by_safety", "failed"] | None = None

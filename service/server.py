@@ -379,6 +379,22 @@ class SaroaService:
         except Exception as exc:
             self.errors.append(f"put {key}: {exc!r}")
 
+    def _put_update(
+        self, op: Operation, phase: api.UpdatePhase, *, t_s: float | None = None, **fields: Any
+    ) -> None:
+        """Publish ``operation/<id>``: ``phase``, the operation's progress now, the time
+        (``t_s``, else now) and ``fields`` (result, reason, safety_event, metrics)."""
+        self._put(
+            f"{self.prefix}/operation/{op.operation_id}",
+            api.OperationUpdate(
+                operation_id=op.operation_id,
+                phase=phase,
+                progress=op.progress,
+                t_s=time.monotonic() if t_s is None else t_s,
+                **fields,
+            ),
+        )
+
     def _on_safety_event(self, event: SafetyEvent) -> None:
         """Called from the SYNC cycle: keep it short."""
         self._last_event = event
@@ -905,12 +921,7 @@ class SaroaService:
             plan_id=stored.plan_id,
             duration_s=traj.duration_s,
         )
-        self._put(
-            f"{self.prefix}/operation/{op_id}",
-            api.OperationUpdate(
-                operation_id=op_id, phase="accepted", progress=0.0, t_s=time.monotonic()
-            ),
-        )
+        self._put_update(op, "accepted")
         self._begin_segment(op)
         return api.ExecuteResponse(
             accepted=True,
@@ -1060,16 +1071,7 @@ class SaroaService:
                 f"operation {op.operation_id} paused at {100 * op.progress:.0f} %, holding on "
                 "the path; send resume or cancel",
             )
-            self._put(
-                f"{self.prefix}/operation/{op.operation_id}",
-                api.OperationUpdate(
-                    operation_id=op.operation_id,
-                    phase="paused",
-                    progress=op.progress,
-                    t_s=time.monotonic(),
-                    reason=res.reason,
-                ),
-            )
+            self._put_update(op, "paused", reason=res.reason)
 
     def _still_paused(self, op: Operation) -> bool:
         """Re-read under the lock: a cancel, an estop or a trip may have ended it."""
@@ -1168,16 +1170,7 @@ class SaroaService:
                     entity=f"trajectory/segment_{op.segments}",
                 )
             self._begin_segment(op)
-        self._put(
-            f"{self.prefix}/operation/{op.operation_id}",
-            api.OperationUpdate(
-                operation_id=op.operation_id,
-                phase="resumed",
-                progress=op.progress,
-                t_s=time.monotonic(),
-                reason=plan.reason,
-            ),
-        )
+        self._put_update(op, "resumed", reason=plan.reason)
         return self._cmd(True, f"resumed {op.operation_id}: {plan.reason}")
 
     def _finish_operation(self, op: Operation, end: tuple[Outcome, str] | None = None) -> None:
@@ -1249,26 +1242,21 @@ class SaroaService:
             self._set_state(
                 OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
             )
-        self._put(
-            f"{self.prefix}/operation/{op.operation_id}",
-            api.OperationUpdate(
-                operation_id=op.operation_id,
-                phase="final",
-                progress=op.progress,
-                t_s=time.monotonic(),
-                result=res.outcome.value,
-                reason=res.reason,
-                safety_event=event_msg,
-                metrics={
-                    **summary,
-                    **op.extremes,
-                    "recording": str(op.recorder.path) if op.recorder else None,
-                    "kind": op.plan.kind,
-                    "segments": op.segments,
-                    "operating_state": self._state.value,
-                    "operating_state_reason": self._state_reason,
-                },
-            ),
+        self._put_update(
+            op,
+            "final",
+            result=res.outcome.value,
+            reason=res.reason,
+            safety_event=event_msg,
+            metrics={
+                **summary,
+                **op.extremes,
+                "recording": str(op.recorder.path) if op.recorder else None,
+                "kind": op.plan.kind,
+                "segments": op.segments,
+                "operating_state": self._state.value,
+                "operating_state_reason": self._state_reason,
+            },
         )
 
     # ------------------------------------------------------------------ supervisor
@@ -1317,15 +1305,7 @@ class SaroaService:
                 self._finish_operation(op)
             elif now - op.last_progress_s >= self.settings.progress_period_s:
                 op.last_progress_s = now
-                self._put(
-                    f"{self.prefix}/operation/{op.operation_id}",
-                    api.OperationUpdate(
-                        operation_id=op.operation_id,
-                        phase="progress",
-                        progress=op.progress,
-                        t_s=now,
-                    ),
-                )
+                self._put_update(op, "progress", t_s=now)
         elif self._state in (OperatingState.ENABLED, OperatingState.FAULT):
             # idle: the monitor still watches the arm (EMCY, heartbeat, drift while holding);
             # its time is read under the monitor's lock (a reset in the worker may have
