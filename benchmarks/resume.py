@@ -15,38 +15,21 @@ import time
 
 import numpy as np
 
+from planning.metrics import distance_to_polyline
 from planning.resume import plan_resume
 from planning.scene import BUILTIN_SCENES
 from safety.stop_ramp import controlled_stop
 from service.planning_job import PlanningContext
-from service.run_job import prepare
+from service.run_job import prepare_default_move
 
 FRACTIONS = (0.1, 0.3, 0.5, 0.7, 0.9)
-
-
-def _distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    w = np.clip(
-        np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30), 0, 1
-    )
-    return float(np.min(np.linalg.norm(a + w[:, None] * ab - p, axis=1)))
 
 
 def main() -> None:
     """Print the figures per scene and pause point."""
     for name in BUILTIN_SCENES:
         ctx = PlanningContext.open(name)
-        spec = ctx.scene.export()
-        _, traj = prepare(
-            ctx,
-            np.asarray(spec["default_start_mm"], dtype=float),
-            np.asarray(spec["default_goal_mm"], dtype=float),
-            planner="joint",
-            seed=0,
-            rate_hz=250.0,
-            tip_speed_max_mm_s=20.0,
-        )
+        traj = prepare_default_move(ctx)
         qdd = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used])
         print(f"== {name}: default move {traj.duration_s:.2f} s")
         for frac in FRACTIONS:
@@ -72,7 +55,7 @@ def main() -> None:
                 print(f"  paused at {100 * frac:3.0f} %: {plan.status.value}: {plan.reason}")
                 continue
             step = max(len(r.q_rad) // 400, 1)
-            dev = max(_distance_to_polyline(p, np.asarray(traj.q_rad)) for p in r.q_rad[::step])
+            dev = max(distance_to_polyline(p, np.asarray(traj.q_rad)) for p in r.q_rad[::step])
             print(
                 f"  paused at {100 * frac:3.0f} % (rest at t={tau:5.2f} s, ramp "
                 f"{ramp.duration_s:.2f} s): re-timed in {np.median(times) * 1e3:5.1f} ms, "

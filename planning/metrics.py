@@ -55,6 +55,19 @@ def resample_by_arc_length(points: FloatArray, step_mm: float) -> tuple[FloatArr
     return out, su
 
 
+def distance_to_polyline(point: FloatArray, polyline: FloatArray) -> float:
+    """Distance from ``point`` (d,) to the polyline through the rows of ``polyline`` (N, d),
+    N >= 2, in their units (rad for joint paths): the nearest point of its segments."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    w = np.clip(
+        np.einsum("ij,ij->i", point - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30),
+        0,
+        1,
+    )
+    return float(np.min(np.linalg.norm(a + w[:, None] * ab - point, axis=1)))
+
+
 def path_metrics(
     scene: Scene, q5d_rad: FloatArray, tip_mm: FloatArray, step_mm: float = 0.5
 ) -> PathMetrics:

@@ -200,6 +200,25 @@ def prepare(
     return report, traj
 
 
+def prepare_default_move(
+    ctx: PlanningContext, *, rate_hz: float = 250.0, tip_speed_max_mm_s: float = 20.0
+) -> Trajectory:
+    """The scene's default move (``default_start_mm`` to ``default_goal_mm``), planned in
+    joint space (seed 0) and timed at ``rate_hz``; raises :class:`BadInput` as
+    :func:`prepare` does."""
+    spec = ctx.scene.export()
+    _, traj = prepare(
+        ctx,
+        np.asarray(spec["default_start_mm"], dtype=float),
+        np.asarray(spec["default_goal_mm"], dtype=float),
+        planner="joint",
+        seed=0,
+        rate_hz=rate_hz,
+        tip_speed_max_mm_s=tip_speed_max_mm_s,
+    )
+    return traj
+
+
 def trajectory_setpoints_after(
     rig: ArmRig,
     trip_t_s: float,

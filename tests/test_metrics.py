@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.metrics import path_metrics, psi_rad, resample_by_arc_length
+from planning.metrics import distance_to_polyline, path_metrics, psi_rad, resample_by_arc_length
 from planning.scene import load_builtin_scene
 
 
@@ -49,3 +49,11 @@ def test_resample_by_arc_length_is_uniform() -> None:
     out, s = resample_by_arc_length(pts, 0.5)
     assert np.allclose(np.diff(s), 0.5)
     assert np.allclose(out[-1], [1, 3, 0]) and np.allclose(out[2], [1, 0, 0])
+
+
+def test_distance_to_polyline_is_to_the_nearest_segment_point() -> None:
+    poly = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    assert distance_to_polyline(np.array([1.0, 0.0]), poly) == 0.0  # on the first segment
+    assert distance_to_polyline(np.array([1.0, 0.5]), poly) == 0.5  # above it
+    assert distance_to_polyline(np.array([3.0, 1.0]), poly) == 1.0  # beside the second
+    assert np.isclose(distance_to_polyline(np.array([-3.0, -4.0]), poly), 5.0)  # past an end

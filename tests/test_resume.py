@@ -11,12 +11,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from planning.metrics import distance_to_polyline
 from planning.resume import ResumeStatus, plan_resume, remaining_path
 from planning.timing import Trajectory
 from safety.checks import preflight
 from safety.stop_ramp import controlled_stop
 from service.planning_job import PlanningContext
-from service.run_job import prepare
+from service.run_job import prepare_default_move
 from service.safety_shell import timing_limits
 
 SCENES = ("bladder", "cholecystectomy")
@@ -26,17 +27,7 @@ PROPS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCh
 @functools.cache
 def paused_move(name: str) -> tuple[PlanningContext, Trajectory]:
     ctx = PlanningContext.open(name)
-    spec = ctx.scene.export()
-    _, traj = prepare(
-        ctx,
-        np.asarray(spec["default_start_mm"], dtype=float),
-        np.asarray(spec["default_goal_mm"], dtype=float),
-        planner="joint",
-        seed=0,
-        rate_hz=250.0,
-        tip_speed_max_mm_s=20.0,
-    )
-    return ctx, traj
+    return ctx, prepare_default_move(ctx)
 
 
 def pause_at(traj: Trajectory, frac: float) -> tuple[float, np.ndarray]:
@@ -46,15 +37,6 @@ def pause_at(traj: Trajectory, frac: float) -> tuple[float, np.ndarray]:
     ramp = controlled_stop(traj, float(traj.t_s[k]), qdd)
     assert ramp.ok, ramp.reason
     return float(ramp.tau_s[-1]), np.asarray(ramp.q_rad[-1])
-
-
-def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    w = np.clip(
-        np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30), 0, 1
-    )
-    return float(np.min(np.linalg.norm(a + w[:, None] * ab - p, axis=1)))
 
 
 @PROPS
