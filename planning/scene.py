@@ -343,9 +343,9 @@ def _eberly_root(
     return s
 
 
-def _eberly_distance(e: FloatArray, y: FloatArray, iterations: int) -> FloatArray:
-    """Distance from first-octant points ``y`` (N, k) to the (hyper)ellipse with ``e`` sorted
-    descending; the general case of Eberly's algorithm."""
+def _eberly_closest(e: FloatArray, y: FloatArray, iterations: int) -> tuple[FloatArray, FloatArray]:
+    """The closest points (N, k) of the (hyper)ellipse with ``e`` sorted descending to the
+    first-octant points ``y`` (N, k), and each point's level ``g = |y / e|^2 - 1`` (N,)."""
     z = y / e
     g = np.einsum("ni,ni->n", z, z) - 1.0
     r = (e / e[-1]) ** 2
@@ -355,6 +355,13 @@ def _eberly_distance(e: FloatArray, y: FloatArray, iterations: int) -> FloatArra
     s = _eberly_root(rz, r, lo, hi, iterations)
     with np.errstate(divide="ignore", invalid="ignore"):
         closest = r * y / (s[:, None] + r)
+    return closest, g
+
+
+def _eberly_distance(e: FloatArray, y: FloatArray, iterations: int) -> FloatArray:
+    """Distance from first-octant points ``y`` (N, k) to the (hyper)ellipse with ``e`` sorted
+    descending; the general case of Eberly's algorithm."""
+    closest, g = _eberly_closest(e, y, iterations)
     out = np.linalg.norm(closest - y, axis=1)
     return np.asarray(np.where(np.abs(g) < 1e-15, 0.0, out))
 

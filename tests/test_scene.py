@@ -211,14 +211,7 @@ def test_the_ellipsoid_root_converges_fast_to_a_closest_point(
     y = np.abs(rng.normal(size=(64, 3))) * e * scale
     y = y[y[:, 2] > 1e-6 * e[2]]  # off the short-axis plane (its own closed-form case)
     assume(len(y) > 0)
-    z = y / e
-    g = np.einsum("ni,ni->n", z, z) - 1.0
-    r = (e / e[-1]) ** 2
-    rz = r * z
-    lo = np.where(g < 0.0, z[:, -1] - 1.0, 0.0)
-    hi = np.where(g < 0.0, 0.0, np.linalg.norm(rz, axis=1) - 1.0)
-    s = scene_mod._eberly_root(rz, r, lo, hi, 16)  # at most 16 iterations
-    x = r * y / (s[:, None] + r)  # the closest point, first octant
+    x, _ = scene_mod._eberly_closest(e, y, 16)  # the closest points; at most 16 iterations
     on_surface = np.einsum("ni,ni->n", x / e, x / e)
     assert np.allclose(on_surface, 1.0, atol=1e-9)
     # y - x is along the normal x / e^2 at x
