@@ -14,6 +14,7 @@ from drivers.base import MeasuredState
 from service.streamer import (
     ALLOW,
     Execution,
+    ExecutionResult,
     GuardAction,
     GuardDecision,
     Outcome,
@@ -161,18 +162,28 @@ def test_estop_is_a_cancelled_quick_stop() -> None:
     assert drv.quick_stops == 1 and drv.hook is None
 
 
+def trip_in_the_ramp(
+    request: str, cycle: int, decision: GuardDecision
+) -> tuple[ExecutionResult, FakeDriver]:
+    """``request`` ("pause" or "cancel") after 10 cycles, then the monitor's ``decision`` at
+    ``cycle`` while the 8-setpoint stop ramp runs; the run to its end."""
+    g = ScriptedGuard()
+    g.feedback[cycle] = decision
+    ex, drv, _ = start(g, n_ramp=8)
+    cycles(ex, drv, 10)
+    getattr(ex, request)()
+    run_to_end(ex, drv)
+    assert ex.result is not None
+    return ex.result, drv
+
+
 def test_a_monitor_quick_stop_in_a_pause_ramp_is_stopped_by_safety() -> None:
     """A pause (or cancel) asked for a stop; a monitor trip during its ramp is still the
     monitor's: stopped_by_safety, not paused or cancelled."""
     for request in ("pause", "cancel"):
-        g = ScriptedGuard()
-        g.feedback[12] = GuardDecision(GuardAction.QUICK_STOP, False, "pivot error 3 mm > 2 mm")
-        ex, drv, _ = start(g, n_ramp=8)
-        cycles(ex, drv, 10)
-        getattr(ex, request)()
-        run_to_end(ex, drv)
-        r = ex.result
-        assert r is not None and r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
+        hard = GuardDecision(GuardAction.QUICK_STOP, False, "pivot error 3 mm > 2 mm")
+        r, drv = trip_in_the_ramp(request, 12, hard)
+        assert r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
         assert r.reason == "pivot error 3 mm > 2 mm" and drv.quick_stops == 1
 
 
@@ -202,15 +213,9 @@ def test_a_monitor_controlled_stop_in_a_pause_ramp_is_stopped_by_safety() -> Non
     """A SOFT finding (e.g. tip speed) while a pause or cancel ramps down: the ramp goes on,
     but the run is the monitor's stop, with the monitor's reason."""
     for request in ("pause", "cancel"):
-        g = ScriptedGuard()
         soft = GuardDecision(GuardAction.CONTROLLED_STOP, True, "tip speed 21 mm/s > 20 mm/s")
-        g.feedback[13] = soft
-        ex, drv, _ = start(g, n_ramp=8)
-        cycles(ex, drv, 10)
-        getattr(ex, request)()
-        run_to_end(ex, drv)
-        r = ex.result
-        assert r is not None and r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
+        r, drv = trip_in_the_ramp(request, 13, soft)
+        assert r.outcome is Outcome.STOPPED_BY_SAFETY, (request, r)
         assert r.reason == soft.reason and r.trip_cycle == 13 and drv.quick_stops == 0
 
 
