@@ -208,6 +208,18 @@ class DriveStatus:
 # --- the interface -----------------------------------------------------------------------------
 
 
+class Lifecycle(Enum):
+    """The driver's lifecycle, after ros2_control's hardware lifecycle."""
+
+    UNCONFIGURED = "unconfigured"
+    """Constructed; receiving (heartbeats, EMCY) but nothing sent."""
+    INACTIVE = "inactive"
+    """Configured, NMT operational, SYNC running; drives not (or no longer) enabled."""
+    ACTIVE = "active"
+    """Every drive OPERATION ENABLED; setpoints accepted."""
+    FINALIZED = "finalized"
+
+
 class ArmDriver(ABC):
     """The five-joint arm as the streamer and the safety monitor see it.
 

@@ -31,7 +31,6 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any, Self
 
 import can
@@ -50,6 +49,7 @@ from drivers.base import (
     EmcyRecord,
     FeedbackStatus,
     FloatArray,
+    Lifecycle,
     MeasuredState,
     NodeStatus,
     open_bus,
@@ -690,18 +690,6 @@ def _ids(ids: Sequence[int]) -> str:
 
 
 # --- the driver ----------------------------------------------------------------------------------
-
-
-class Lifecycle(Enum):
-    """After ros2_control's hardware lifecycle."""
-
-    UNCONFIGURED = "unconfigured"
-    """Constructed; receiving (heartbeats, EMCY) but nothing sent."""
-    INACTIVE = "inactive"
-    """Configured, NMT operational, SYNC running; drives not (or no longer) enabled."""
-    ACTIVE = "active"
-    """Every drive OPERATION ENABLED; setpoints accepted."""
-    FINALIZED = "finalized"
 
 
 @dataclass

@@ -15,8 +15,15 @@ import math
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-CONTROL_PERIOD_S = 0.004
-"""250 Hz, the CiA 402 cyclic-synchronous-position cycle (``planning.timing``'s default)."""
+CONTROL_RATE_HZ = 250.0
+"""The control rate, Hz: one CiA 402 cyclic-synchronous-position cycle (one SYNC) per
+period. The one home of the default: ``saroa run --rate``, ``[service] rate_hz``, the
+control process and the benchmarks take it from here."""
+CONTROL_PERIOD_S = 1.0 / CONTROL_RATE_HZ
+"""The control period, s (4 ms): ``1 / CONTROL_RATE_HZ``."""
+TIP_SPEED_MAX_MM_S = 20.0
+"""The forceps tip-speed limit inside the body, mm/s: the one home of the default (timing,
+the monitor, ``saroa run``, the service's settings)."""
 
 
 class SafetyLimits(BaseModel):
@@ -101,7 +108,7 @@ class SafetyLimits(BaseModel):
         "encoder samples are noisy).",
     )
     tip_speed_max_mm_s: float = Field(
-        20.0,
+        TIP_SPEED_MAX_MM_S,
         gt=0,
         description="Forceps tip speed limit, mm/s; matches planning.timing's default. "
         "Pass the value the trajectory was timed with.",
@@ -205,3 +212,36 @@ class SafetyLimits(BaseModel):
                 "period)"
             )
         return self
+
+
+def production_limits(
+    control_period_s: float = CONTROL_PERIOD_S, tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S
+) -> SafetyLimits:
+    """The limits the product runs under at a control period: the one home of the timing
+    limits (the streaming loop, the service's preflight and the control process all use it).
+
+    They count control periods, with a floor in ms (CODE_STYLE): a Python loop on a shared
+    2-core machine stalls for 2-7 ms now and then (FIELD-NOTES), so the feedback watchdog is
+    6 periods but at least 40 ms, a cycle is SOFT-late past 4 periods (at least 30 ms) and a
+    warning past 2 periods. The driver's own watchdog (50 ms) and the drives' SYNC-loss
+    (50 ms) and host-heartbeat (0x1016, 250 ms) reactions stand behind these. A following
+    error must last 3 periods (at least 12 ms, as at 250 Hz) before it trips: at 50 Hz a
+    fixed 12 ms is less than one period, and any two consecutive samples beyond the window
+    would trip HARD.
+    """
+    return SafetyLimits(
+        control_period_s=control_period_s,
+        tip_speed_max_mm_s=tip_speed_max_mm_s,
+        following_error_timeout_s=max(3 * control_period_s, 0.012),
+        feedback_age_max_s=max(6 * control_period_s, 0.040),
+        deadline_warning_s=2 * control_period_s,
+        deadline_overrun_max_s=max(4 * control_period_s, 0.030),
+    )
+
+
+def following_error_timeout_ms(control_period_s: float) -> int:
+    """The drives' following-error timeout (0x6066), ms, in whole periods: 3 periods, at
+    least 20 ms (the drives check it per SYNC step; 20 ms at 50 Hz would fault on the first
+    step beyond the window). The host's mirror is ``production_limits``'
+    ``following_error_timeout_s``."""
+    return max(20, math.ceil(3.0 * control_period_s * 1000.0))

@@ -7,7 +7,6 @@ tests) and the simulated arm, if any, runs as its own process (``saroa sim-arm``
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -24,6 +23,7 @@ from drivers.base import open_bus
 from drivers.canopen_driver import CanopenArmDriver, CanopenConfig
 from drivers.sim_arm import SimArm
 from planning.robot import RobotDescription
+from safety.config import following_error_timeout_ms
 
 FloatArray = NDArray[np.float64]
 
@@ -141,9 +141,8 @@ def open_rig(
     # CPython hands the GIL over every 5 ms by default; the SYNC cycle, the receive thread and
     # the simulated drives share one interpreter, so ask for 0.5 ms hand-overs.
     sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
-    # 0x6066 in whole SYNC periods: the drives check it per SYNC step, and 20 ms at 50 Hz
-    # would fault on the first step beyond the window (the host's mirror: timing_limits)
-    config.setdefault("following_error_timeout_ms", max(20, math.ceil(3000.0 / rate_hz)))
+    # 0x6066 in whole SYNC periods (the host's mirror: safety.config.production_limits)
+    config.setdefault("following_error_timeout_ms", following_error_timeout_ms(1.0 / rate_hz))
     cfg = CanopenConfig(
         node_ids=node_ids,
         sync_period_s=1.0 / rate_hz,

@@ -25,7 +25,7 @@ from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
 from planning.timing import Trajectory
 from safety import checks
-from safety.config import SafetyLimits
+from safety.config import SafetyLimits, production_limits
 from safety.events import SafetyEvent, Severity
 from safety.monitor import Action, MonitorInputs, ResetResult, SafetyMonitor, Verdict
 from safety.stop_ramp import StopRamp, controlled_stop
@@ -49,25 +49,8 @@ _ACTION = {
 
 
 def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyLimits:
-    """Safety limits for a control period, with timing bounds this host can keep.
-
-    A Python loop on a shared 2-core machine stalls for 2-7 ms now and then (FIELD-NOTES),
-    and with the simulated arm in the same process its answers queue behind the same
-    interpreter; so the feedback watchdog is 6 periods but at least 40 ms, a cycle is
-    SOFT-late past 4 periods (at least 30 ms) and a warning past 2 periods. The driver's own
-    watchdog (50 ms) and the drives' SYNC-loss (50 ms) and host-heartbeat (0x1016, 250 ms)
-    reactions stand behind these. A following error must last 3 periods (at least 12 ms, as
-    at 250 Hz) before it trips: at 50 Hz a fixed 12 ms is less than one period, and any two
-    consecutive samples beyond the window would trip HARD.
-    """
-    return SafetyLimits(
-        control_period_s=control_period_s,
-        tip_speed_max_mm_s=tip_speed_max_mm_s,
-        following_error_timeout_s=max(3 * control_period_s, 0.012),
-        feedback_age_max_s=max(6 * control_period_s, 0.040),
-        deadline_warning_s=2 * control_period_s,
-        deadline_overrun_max_s=max(4 * control_period_s, 0.030),
-    )
+    """:func:`safety.config.production_limits` (their one home), under its former name."""
+    return production_limits(control_period_s, tip_speed_max_mm_s)
 
 
 def _stop_ramp(traj: Trajectory, k: int) -> StopRamp:
