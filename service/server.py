@@ -1,32 +1,41 @@
-"""``saroa serve``: the long-running plan-and-execute service over zenoh.
+"""``saroa serve``: the long-running plan-and-execute service over zenoh: composition and edge.
 
-One process holds a zenoh session (listen endpoint, multicast scouting off), the arm driver
-(by default the virtual bus with the simulated arm in-process), the planners with roadmaps
-cached per scene, the safety monitor, the streaming loop, rerun recordings and the journal.
+What decides is :mod:`service.lifecycle`, a pure transition table; what moves the arm is the
+control process behind :class:`service.control.interface.ArmControl` (its own process, at
+real-time priority: the CAN bus, the SYNC cycle, the streaming loop, the safety monitor and
+the stop ramps). This module wires them to zenoh, the planning process, the journal and the
+recordings, and carries out the lifecycle's effects.
 
-Threads: zenoh's callbacks only parse and hand work to a bounded queue (or answer the
-instant commands: ``state``, ``cancel``, ``pause``, ``estop``); one worker thread plans and
-starts executions (and resumes paused ones); the SYNC cycle streams; a supervisor thread
-publishes state and progress and closes finished operations.
+Threads, each with one job; none of them can stall a motion (the control process has its
+own interpreter):
 
-An operation runs to its final result through one or more segments: ``pause`` is the
-controlled stop along the path (:mod:`safety.stop_ramp`) that leaves the operation open,
-PAUSED, holding on the path under the idle monitor; ``resume`` re-times the rest of the same
-path from rest (:mod:`planning.resume`, in the planning process), preflights it from the
-measured state and streams it as the next segment; ``cancel`` or ``estop`` while paused end
-the operation cancelled, and a monitor trip while paused ends it stopped by safety (CRTK's
-pause/resume; the dVRK's arms hold position while paused).
+* **zenoh's callbacks** only turn messages into events. The emergency stop is the exception
+  that proves the rule: any message on ``estop`` (query or put, well formed or not) commands
+  the control process's quick stop *first*, then becomes an event. Malformed requests are
+  answered at once with a structured error and change nothing; ``state`` is answered from
+  the latest snapshot.
+* **the lifecycle thread** applies every event in order (:func:`service.lifecycle.step`)
+  and carries out the effects that are quick: replies, publications, journal records, the
+  quick stop. One place sets the state.
+* **the preparing thread** plans, times and preflights an execution (or a realignment, or a
+  resume's remainder) in the planning process, and sets up its recording; its answer is a
+  ``Prepared`` event.
+* **the control thread** sends the lifecycle's commands to the control process one at a time
+  (enable and reset take seconds); each answer is a ``ControlDone`` event.
+* **the telemetry thread** drains the control process's per-cycle ring and its events:
+  ``measured_js``/``setpoint_js``, progress, the operation's pivot and clearance extremes,
+  the recordings (kept running for :data:`RECORD_AFTER_STOP_S` after a stop), and the
+  control's events as lifecycle events (a segment's end, a trip while holding).
+* **the plan thread** answers ``plan`` requests (they change nothing).
 
-Every request gets a reply or a structured error; none can stop the service.
+Every request gets a reply: a result (``reply``) or a structured error (``reply_err``, one
+:class:`service.api.ErrorReply`), never silence.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
-import dataclasses
-import enum
-import gc
+import itertools
 import json
 import logging
 import queue
@@ -43,8 +52,6 @@ import zenoh
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
-from drivers.base import MeasuredState
-from planning.kinematics import SaroaKinematics
 from planning.planner import PlanStatus
 from planning.realign import DONE_MM as REALIGN_DONE_MM
 from planning.realign import RealignStatus, plan_realignment
@@ -52,19 +59,29 @@ from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
 from planning.timing import Trajectory
-from safety.checks import safety_model
-from safety.events import SafetyEvent
+from safety.checks import preflight, safety_model
+from safety.config import production_limits
 from safety.realign import preflight_realignment
 from service import api
-from service.arm_rig import ArmRig, open_rig
+from service import lifecycle as lc
+from service.control.interface import (
+    ArmControl,
+    ControlConfig,
+    ControlEvent,
+    ControlResult,
+    ControlStatus,
+    EventKind,
+    MonitorSpec,
+    SegmentSpec,
+    TelemetryBatch,
+)
 from service.journal import Journal
+from service.lifecycle import OperatingState
 from service.plan_worker import PlanJob, PlanWorker, ResumeJob
 from service.planning_job import BadInput, PlanningContext
 from service.recording import OperationRecorder
-from service.run_job import gc_frozen, wait_for_feedback
-from service.safety_shell import SafetyShell
 from service.settings import ServiceSettings
-from service.streamer import Execution, ExecutionResult, Outcome, merge_summaries
+from service.streamer import merge_summaries
 from service.zenoh_edge import open_session
 
 FloatArray = NDArray[np.float64]
@@ -74,13 +91,25 @@ LOG = logging.getLogger("saroa.service")
 # scene's default start, reachable within all limits); a real arm reports its own.
 HOME_TIP_MM = (810.0, 0.0, -360.0)
 
-
 AT_GOAL_TOLERANCE_RAD = 0.005
 """A paused operation with nothing left to move succeeds on resume only with every joint
 this close to the goal (the streamer's settle tolerance)."""
 
-CLOSED_RECORDERS_MAX = 4096
-"""Closed recordings kept alive while the drives are enabled (a few kB each)."""
+CURRENT_STATE_WAIT_S = 1.0
+"""MoveIt's CurrentStateMonitor default: a request that needs the measured state waits this
+long for a valid one, then answers ``state_stale``."""
+
+AT_REST_WAIT_S = 3.0
+"""A preempting execution waits this long for the stopped arm to come to rest."""
+
+RECORD_AFTER_STOP_S = 2.0
+"""An operation's recording keeps the measured arm for this long after its final."""
+
+MAX_OPEN_REQUESTS = 64
+"""Requests waiting for their reply at once; beyond, ``busy`` at the door."""
+
+PLANS_KEPT = 32
+"""Stored plans for ``execute`` by id (the oldest is dropped)."""
 
 QUERYABLES = (
     "plan",
@@ -96,6 +125,21 @@ QUERYABLES = (
     "state",
 )
 
+ERROR_CODES = frozenset(
+    (
+        "payload_too_large",
+        "malformed_json",
+        "invalid_request",
+        "unknown_scene",
+        "unreachable",
+        "busy",
+        "faulted",
+        "state_stale",
+        "not_found",
+        "internal",
+    )
+)
+
 
 class StateStale(RuntimeError):
     """A request needs the arm's measured state, and no valid one came in time."""
@@ -105,122 +149,119 @@ class OffPivot(RuntimeError):
     """A plan from the measured state, with the forceps axis off the trocar pivot."""
 
 
-class OperatingState(enum.Enum):
-    """CRTK-style operating state."""
-
-    DISABLED = "DISABLED"
-    ENABLED = "ENABLED"
-    BUSY = "BUSY"
-    PAUSED = "PAUSED"
-    FAULT = "FAULT"
-
-
 @dataclass
 class StoredPlan:
-    """A plan kept for a later ``execute`` by id; or a realignment (``kind="realign"``,
-    no request, response or planner result: see :meth:`SaroaService.recover`)."""
+    """A plan kept for a later ``execute`` by id."""
 
     plan_id: str
-    request: api.PlanRequest | None
+    request: api.PlanRequest
     ctx: PlanningContext
     trajectory: Trajectory
-    response: api.PlanResponse | None
+    response: api.PlanResponse
     result: Any
     roadmap_nodes: FloatArray
     roadmap_edges: NDArray[np.int_]
-    kind: str = "plan"
 
 
 @dataclass
-class Operation:
-    """A running or finished execution."""
+class OpData:
+    """What the service keeps for one operation beside the lifecycle's :class:`lc.Op`:
+    its plan, its segments, its recording and its figures. Released after its final."""
 
-    operation_id: str
-    plan: StoredPlan
-    execution: Execution
-    shell: SafetyShell
-    recorder: OperationRecorder | None
-    started_s: float
-    last_progress_s: float = 0.0
-    result: ExecutionResult | None = None
-    trips_from: int = 0
-    """``shell.trip_count`` when it started: its own trips come after."""
-    extremes: dict[str, float] = field(
-        default_factory=lambda: {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
-    )
+    op_id: str
+    kind: lc.OpKind
+    ctx: PlanningContext
+    plan: StoredPlan | None = None
+    realign_reason: str = ""
     trajectory: Trajectory | None = None
-    """The segment being streamed (the plan's trajectory, then each resumed remainder)."""
-    on_cycle: Any = None
-    """The recorder's cycle logger, shared by the segments (one timeline)."""
-    paused: bool = False
-    pause_tau_s: float = 0.0
-    """Where on ``trajectory`` (its time, s) the pause ramp came to rest."""
+    """The segment being streamed (the plan's, then each resumed remainder)."""
+    segment: int = 1
+    spec: SegmentSpec | None = None
+    recorder: OperationRecorder | None = None
+    started_s: float = 0.0
+    summaries: list[dict[str, Any]] = field(default_factory=list)
+    trip: dict[str, Any] | None = None
+    findings: tuple[dict[str, Any], ...] = ()
+    max_pivot_error_mm: float = 0.0
+    min_clearance_mm: float = float("inf")
+    pause_tau_s: float | None = None
     pause_q_rad: FloatArray | None = None
-    """The pause ramp's last setpoint (5,) rad: where the arm holds, on the path."""
     done_fraction: float = 0.0
-    """The operation's progress when the current segment started, 0..1."""
-    segments: int = 1
-    segment_summaries: list[dict[str, Any]] = field(default_factory=list)
-    """The summaries of the segments that ended in a pause, oldest first."""
-
-    @property
-    def segment(self) -> Trajectory:
-        return self.trajectory if self.trajectory is not None else self.plan.trajectory
-
-    @property
-    def progress(self) -> float:
-        """0..1 over all segments: trajectory time done, as a fraction of the whole."""
-        if self.paused:
-            return self.done_fraction
-        return self.done_fraction + (1.0 - self.done_fraction) * self.execution.progress
+    """Progress when the current segment started, 0..1."""
+    progress: float = 0.0
+    last_progress_s: float = 0.0
+    close_at_s: float | None = None
+    """When to close the recording (:data:`RECORD_AFTER_STOP_S` after the final)."""
+    recording_error: str | None = None
+    plan_response: api.PlanResponse | None = None
+    model: Any = None
+    """The safety model (FK, exact clearance) for the extremes, made on first use."""
+    next_segment: tuple[Trajectory, SegmentSpec] | None = None
+    """A resume's remainder, prepared: it becomes the segment once the control starts it."""
 
 
 @dataclass
-class _Work:
-    kind: str
+class _Pending:
+    """A zenoh query waiting for its reply, with its decoded body."""
+
     query: zenoh.Query
-    payload: bytes
-    received_s: float = field(default_factory=time.monotonic)
+    kind: str
+    body: BaseModel | None
+    received_s: float
 
 
 class SaroaService:
-    """The service; :meth:`start`, then :meth:`stop` (or use as a context manager)."""
+    """The service; :meth:`start`, then :meth:`stop` (or use as a context manager).
 
-    def __init__(self, settings: ServiceSettings, *, robot: RobotDescription | None = None):
+    ``control``: the arm (tests may pass one); by default a
+    :class:`service.control.client.ProcessArmControl` built from the settings.
+    """
+
+    def __init__(
+        self,
+        settings: ServiceSettings,
+        *,
+        robot: RobotDescription | None = None,
+        control: ArmControl | None = None,
+    ) -> None:
         self.settings = settings
         self.robot = robot or load_robot(settings.robot_file)
         self.prefix = settings.key_prefix.rstrip("/")
-        self._contexts: dict[str, PlanningContext] = {}
-        self._plans: OrderedDict[str, StoredPlan] = OrderedDict()
-        # finished operations' recorders, kept until the drives are disabled (see
-        # OperationRecorder.close); at most CLOSED_RECORDERS_MAX, then the oldest is dropped
-        self._closed_recorders: collections.deque[OperationRecorder] = collections.deque(
-            maxlen=CLOSED_RECORDERS_MAX
-        )
-        self._queue: queue.Queue[_Work | None] = queue.Queue(maxsize=16)
-        self._lock = threading.RLock()
-        self._state = OperatingState.DISABLED
-        self._state_reason = "drives disabled; send enable, then reset"
-        self._operation: Operation | None = None
-        self._shell: SafetyShell | None = None
-        self._last_event: SafetyEvent | None = None
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self.rig: ArmRig | None = None
-        self.session: zenoh.Session | None = None
-        self._decls: list[Any] = []
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.control: ArmControl | None = control
+        self.life = lc.Life()
         self.journal: Journal | None = None
         self.worker: PlanWorker | None = None
+        self.session: zenoh.Session | None = None
         self.errors: list[str] = []
+        self._contexts: dict[str, PlanningContext] = {}
+        self._plans: OrderedDict[str, StoredPlan] = OrderedDict()
+        self._ops: dict[str, OpData] = {}
+        self._closing: list[OpData] = []
+        self._lock = threading.RLock()
+        self._events: queue.Queue[lc.Event | None] = queue.Queue()
+        self._prepare_q: queue.Queue[lc.Prepare | None] = queue.Queue()
+        self._control_q: queue.Queue[lc.Control | str | None] = queue.Queue()
+        self._plan_q: queue.Queue[int | None] = queue.Queue(maxsize=16)
+        self._pending: dict[int, _Pending] = {}
+        self._rids = itertools.count(1)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._decls: list[Any] = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._status: ControlStatus | None = None
+        self._last_event: api.SafetyEventMsg | None = None
+        self._monitor_scene = "bladder"
+        self._last_js_s = 0.0
+        self._responses: dict[str, api.PlanResponse] = {}
+        """The plan of each prepared execution, for its reply (accepted or rejected)."""
+        self._root_cause_held = False
 
-    # ------------------------------------------------------------------ lifecycle
+    # ------------------------------------------------------------------ start and stop
     def start(self) -> None:
-        """Open the journal, the arm and zenoh; start the worker and supervisor."""
+        """Open the journal, the control process (the arm) and zenoh; start the threads."""
         s = self.settings
         s.journal_path.parent.mkdir(parents=True, exist_ok=True)
         s.recordings_dir.mkdir(parents=True, exist_ok=True)
-        self.worker = PlanWorker()
         self.journal = Journal(s.journal_path)
         scan = self.journal.scan
         self._journal(
@@ -230,74 +271,96 @@ class SaroaService:
             previous_records=len(scan.records),
             previous_torn_tail=scan.torn_tail,
         )
-        home = self._home_q()
-        self.rig = open_rig(
-            self.robot,
-            rate_hz=s.rate_hz,
-            interface=s.bus.interface,
-            channel=s.bus.channel if s.bus.interface != "virtual" else None,
-            simulated_arm=s.bus.simulated_arm and s.bus.interface == "virtual",
-            q0_rad=home,
-            node_ids=s.bus.node_ids,
-            bitrate_bps=s.bus.bitrate,
-            max_bus_load=s.bus.max_bus_load,
-            sniff=False,
-            feedback_timeout_s=s.bus.feedback_timeout_s,
-        )
-        self.rig.driver.start()
-        gc.freeze()  # start-up objects never need scanning; see run_job.gc_frozen
-        ctx = self._context("bladder")
-        self._shell = self._make_shell(ctx)
+        self.worker = PlanWorker()
+        if self.control is None:
+            from service.control.client import ProcessArmControl
+
+            self.control = ProcessArmControl(self._control_config())
+        res = self.control.start()
+        if not res.ok:
+            self.worker.close()
+            raise RuntimeError(f"the control process did not start: {res.reason}")
+        self._status = self.control.status()
         self.session = open_session(
             mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
         )
-        for name in (*QUERYABLES,):
+        for name in QUERYABLES:
             self._decls.append(
                 self.session.declare_queryable(f"{self.prefix}/{name}", self._on_query(name))
             )
+        self._decls.append(
+            self.session.declare_subscriber(f"{self.prefix}/estop", self._on_estop_put)
+        )
         for name in ("measured_js", "setpoint_js", "operating_state", "safety"):
             self._pubs[name] = self.session.declare_publisher(f"{self.prefix}/{name}")
         self._decls.append(self.session.liveliness().declare_token(f"{self.prefix}/alive"))
-        for target, name in ((self._worker, "saroa-worker"), (self._supervisor, "saroa-super")):
+        for target, name in (
+            (self._lifecycle_loop, "saroa-lifecycle"),
+            (self._prepare_loop, "saroa-prepare"),
+            (self._control_loop, "saroa-control"),
+            (self._telemetry_loop, "saroa-telemetry"),
+            (self._plan_loop, "saroa-plan"),
+        ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        self._set_state(
-            OperatingState.DISABLED,
-            "service started: drives disabled; send "
-            "enable, then reset (the safety monitor comes up latched)",
-        )
+        self._publish_state(self.life.operating_state, self.life.reason)
         LOG.info("saroa serving on %s under %s", s.listen, self.prefix)
+
+    def _control_config(self) -> ControlConfig:
+        s = self.settings
+        ctx = self._context("bladder")
+        home = np.asarray(ctx.kin.ik_one(np.asarray(HOME_TIP_MM)), dtype=np.float64)
+        interface = s.bus.interface
+        simulated = s.bus.simulated_arm and interface == "virtual"
+        return ControlConfig(
+            run_dir=str(s.journal_path.parent),
+            monitor=MonitorSpec("bladder", tip_speed_max_mm_s=s.tip_speed_max_mm_s),
+            rate_hz=s.rate_hz,
+            interface="unixcan" if interface == "virtual" else interface,
+            channel=None if interface == "virtual" else s.bus.channel,
+            simulated_arm=simulated,
+            q0_rad=tuple(float(v) for v in home),
+            node_ids=s.bus.node_ids,
+            bitrate_bps=s.bus.bitrate,
+            max_bus_load=s.bus.max_bus_load,
+            robot_file=str(s.robot_file) if s.robot_file else None,
+            driver_options={"feedback_timeout_s": s.bus.feedback_timeout_s},
+        )
 
     def stop(self, reason: str = "shutdown") -> None:
         """Controlled stop of any motion, then close everything; idempotent."""
         if self._stop.is_set():
             return
-        op = self._operation
-        if op is not None and op.result is None:
-            self._stop_operation(op, f"service stopping: {reason}")
+        op = self.life.op
+        if op is not None and self.control is not None:
+            # a controlled stop through the table, so the operation gets its final
+            self._post(lc.CancelRequest(-1, op.op_id))
+            t_end = time.monotonic() + 3.0
+            while self.life.op is not None and time.monotonic() < t_end:
+                time.sleep(0.01)
         self._stop.set()
+        for q in (self._events, self._prepare_q, self._control_q):
+            q.put(None)
         with contextlib.suppress(queue.Full):
-            self._queue.put_nowait(None)
+            self._plan_q.put_nowait(None)
         for t in self._threads:
-            t.join(timeout=5.0)
+            t.join(timeout=3.0)
         for d in reversed(self._decls):
             try:
                 d.undeclare()
             except Exception as exc:  # zenoh teardown must not hide the rest
                 self.errors.append(f"undeclare: {exc!r}")
         for p in self._pubs.values():
-            try:
+            with contextlib.suppress(Exception):
                 p.undeclare()  # type: ignore[no-untyped-call]
-            except Exception as exc:
-                self.errors.append(f"undeclare publisher: {exc!r}")
-        if self.rig is not None:
+        for data in [*self._ops.values(), *self._closing]:
+            self._close_recording(data)
+        if self.control is not None:
             try:
-                self.rig.driver.disable()
+                self.control.close()
             except Exception as exc:
-                self.errors.append(f"disable: {exc!r}")
-            self.rig.close()
-        self._closed_recorders.clear()
+                self.errors.append(f"control close: {exc!r}")
         if self.session is not None:
             self.session.close()  # type: ignore[no-untyped-call]
         if self.worker is not None:
@@ -314,10 +377,6 @@ class SaroaService:
         self.stop()
 
     # ------------------------------------------------------------------ helpers
-    def _home_q(self) -> FloatArray:
-        ctx = self._context("bladder")
-        return np.asarray(ctx.kin.ik_one(np.asarray(HOME_TIP_MM)))
-
     def _context(self, scene: str) -> PlanningContext:
         with self._lock:
             ctx = self._contexts.get(scene)
@@ -332,34 +391,27 @@ class SaroaService:
                 self._contexts[scene] = ctx
             return ctx
 
-    def _make_shell(self, ctx: PlanningContext) -> SafetyShell:
-        return SafetyShell.for_context(
-            ctx,
-            self.settings.control_period_s,
-            self.settings.tip_speed_max_mm_s,
-            t_s=time.monotonic(),
-            on_event=self._on_safety_event,
-        )
+    def _scene_file(self, scene: str) -> str | None:
+        path = self.settings.scene_files.get(scene)
+        return str(path) if path else None
 
-    def _journal(self, record_type: str, **payload: Any) -> None:
+    def _scene_arg(self, scene: str) -> str:
+        path = self.settings.scene_files.get(scene)
+        return str(path) if path else scene
+
+    def _journal(self, record_type: str, **payload: Any) -> bool:
+        """Append a record; a failure is reported to the lifecycle (FAULT, no new work)."""
         if self.journal is None:
-            return
+            return True
         try:
             self.journal.append(record_type, payload)
-        except Exception as exc:  # the journal must never take motion down; report it
+            return True
+        except Exception as exc:  # the record of truth failed: the lifecycle stops new work
             self.errors.append(f"journal: {exc!r}")
             LOG.error("journal append failed: %r", exc)
-
-    def _set_state(self, state: OperatingState, reason: str) -> None:
-        with self._lock:
-            changed = state != self._state or reason != self._state_reason
-            old = self._state
-            self._state, self._state_reason = state, reason
-        if changed:
-            self._journal("state_transition", old=old.value, new=state.value, reason=reason)
-            self._publish(
-                "operating_state", {"state": state.value, "reason": reason, "t_s": time.monotonic()}
-            )
+            if not self._stop.is_set():
+                self._post(lc.JournalFailed(f"{type(exc).__name__}: {exc}"))
+            return False
 
     def _publish(self, name: str, obj: dict[str, Any] | BaseModel) -> None:
         pub = self._pubs.get(name)
@@ -371,55 +423,160 @@ class SaroaService:
         except Exception as exc:
             self.errors.append(f"publish {name}: {exc!r}")
 
-    def _put(self, key: str, obj: BaseModel) -> None:
-        if self.session is None:
-            return
-        try:
-            self.session.put(key, obj.model_dump_json().encode())
-        except Exception as exc:
-            self.errors.append(f"put {key}: {exc!r}")
-
-    def _put_update(
-        self, op: Operation, phase: api.UpdatePhase, *, t_s: float | None = None, **fields: Any
-    ) -> None:
-        """Publish ``operation/<id>``: ``phase``, the operation's progress now, the time
-        (``t_s``, else now) and ``fields`` (result, reason, safety_event, metrics)."""
-        self._put(
-            f"{self.prefix}/operation/{op.operation_id}",
-            api.OperationUpdate(
-                operation_id=op.operation_id,
-                phase=phase,
-                progress=op.progress,
-                t_s=time.monotonic() if t_s is None else t_s,
-                **fields,
-            ),
+    def _publish_state(self, state: OperatingState, reason: str) -> None:
+        self._publish(
+            "operating_state", {"state": state.value, "reason": reason, "t_s": time.monotonic()}
         )
 
-    def _on_safety_event(self, event: SafetyEvent) -> None:
-        """Called from the SYNC cycle: keep it short."""
-        self._last_event = event
+    def _put_update(self, data: OpData, phase: api.UpdatePhase, **fields: Any) -> None:
+        """Publish ``operation/<id>``: phase, progress, the time and ``fields``."""
+        if self.session is None:
+            return
+        msg = api.OperationUpdate(
+            operation_id=data.op_id,
+            phase=phase,
+            progress=min(max(data.progress, 0.0), 1.0),
+            t_s=time.monotonic(),
+            **fields,
+        )
+        try:
+            self.session.put(
+                f"{self.prefix}/operation/{data.op_id}", msg.model_dump_json().encode()
+            )
+        except Exception as exc:
+            self.errors.append(f"put operation/{data.op_id}: {exc!r}")
+
+    def _post(self, event: lc.Event) -> None:
+        self._events.put(event)
+
+    def _status_now(self) -> ControlStatus:
+        assert self.control is not None
+        st = self.control.status()
+        self._status = st
+        return st
+
+    def _measured(self, label: str, wait_s: float = CURRENT_STATE_WAIT_S) -> ControlStatus:
+        """The latest status with valid feedback, waiting up to ``wait_s`` for one (MoveIt's
+        ``waitForCurrentState``); raises :class:`StateStale` naming the feedback's age."""
+        t_end = time.monotonic() + wait_s
+        st = self._status_now()
+        while not (st.alive and st.feedback_ok) and time.monotonic() < t_end:
+            time.sleep(0.005)
+            st = self._status_now()
+        if not (st.alive and st.feedback_ok):
+            why = st.feedback_reason if st.alive else st.reason
+            raise StateStale(f"{label}: no valid measured state within {wait_s:.1f} s ({why})")
+        return st
+
+    def _wait_at_rest(self, timeout_s: float) -> ControlStatus:
+        t_end = time.monotonic() + timeout_s
+        st = self._status_now()
+        while not st.at_rest and time.monotonic() < t_end:
+            time.sleep(0.01)
+            st = self._status_now()
+        return st
 
     # ------------------------------------------------------------------ zenoh edge
     def _on_query(self, kind: str) -> Any:
         def handler(query: zenoh.Query) -> None:
+            if kind == "estop":
+                self._estop_first("emergency stop (estop query)")
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                if kind in ("state", "cancel", "pause", "estop"):
-                    self._reply(query, self._handle_instant(kind, payload))
-                    return
-                try:
-                    self._queue.put_nowait(_Work(kind, query, payload))
-                except queue.Full:
-                    self._reply_err(
-                        query,
-                        api.ErrorReply(
-                            error="busy", message="request queue full (16 pending); retry later"
-                        ),
-                    )
+                self._accept_query(kind, query)
             except Exception as exc:  # never let an exception escape into zenoh
-                self._reply_err(query, api.ErrorReply(error="internal", message=repr(exc)))
+                LOG.exception("query %s", kind)
+                self._reply_err(query, "internal", repr(exc))
 
         return handler
+
+    def _estop_first(self, reason: str) -> None:
+        """The quick stop, before anything is parsed: never refused, never blocks."""
+        if self.control is not None:
+            try:
+                self.control.quick_stop(reason)
+            except Exception as exc:  # the drives' own heartbeat consumers stand behind
+                self.errors.append(f"quick stop: {exc!r}")
+
+    def _on_estop_put(self, sample: zenoh.Sample) -> None:
+        self._estop_first("emergency stop (estop put)")
+        note = ""
+        try:
+            raw = sample.payload.to_bytes()
+            api.parse_payload(raw, api.CommandRequest)
+        except api.PayloadError as exc:
+            note = f"body ignored: {exc.reply.message}"
+        except Exception as exc:
+            note = f"body ignored: {exc!r}"
+        self._post(lc.EstopRequest(None, note=note))
+
+    def _accept_query(self, kind: str, query: zenoh.Query) -> None:
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        if kind == "estop":
+            note = ""
+            try:
+                api.parse_payload(raw, api.CommandRequest)
+            except api.PayloadError as exc:
+                note = f"body ignored: {exc.reply.message}"
+            rid = self._remember(query, kind, None)
+            self._post(lc.EstopRequest(rid, note=note))
+            return
+        models: dict[str, type[BaseModel]] = {
+            "plan": api.PlanRequest,
+            "execute": api.ExecuteRequest,
+        }
+        model = models.get(kind, api.CommandRequest)
+        try:
+            body = api.parse_payload(raw, model)
+        except api.PayloadError as exc:
+            self._journal("request", kind=kind, rejected=exc.reply.message)
+            self._reply_err(query, exc.reply.error, exc.reply.message)
+            return
+        if kind == "state":
+            self._reply(query, self.snapshot())
+            return
+        if len(self._pending) >= MAX_OPEN_REQUESTS:
+            self._reply_err(query, "busy", f"{MAX_OPEN_REQUESTS} requests waiting; retry later")
+            return
+        self._journal("request", kind=kind, request=body.model_dump())
+        if kind == "plan" or (
+            kind == "execute"
+            and isinstance(body, api.ExecuteRequest)
+            and body.plan is not None
+            and body.plan.plan_only
+        ):
+            rid = self._remember(query, kind, body)
+            try:
+                self._plan_q.put_nowait(rid)
+            except queue.Full:
+                self._pending.pop(rid, None)
+                self._reply_err(query, "busy", "16 plans waiting; retry later")
+            return
+        rid = self._remember(query, kind, body)
+        op_id = getattr(body, "operation_id", None)
+        event: lc.Event
+        if kind == "execute":
+            assert isinstance(body, api.ExecuteRequest)
+            event = lc.ExecuteRequest(rid, uuid.uuid4().hex[:12], preempt=body.preempt)
+        elif kind == "recover":
+            event = lc.RecoverRequest(rid, f"realign-{uuid.uuid4().hex[:8]}")
+        elif kind == "cancel":
+            event = lc.CancelRequest(rid, op_id)
+        elif kind == "pause":
+            event = lc.PauseRequest(rid, op_id)
+        elif kind == "resume":
+            event = lc.ResumeRequest(rid, op_id)
+        elif kind == "enable":
+            event = lc.EnableRequest(rid)
+        elif kind == "disable":
+            event = lc.DisableRequest(rid)
+        else:
+            event = lc.ResetRequest(rid)
+        self._post(event)
+
+    def _remember(self, query: zenoh.Query, kind: str, body: BaseModel | None) -> int:
+        rid = next(self._rids)
+        self._pending[rid] = _Pending(query, kind, body, time.monotonic())
+        return rid
 
     def _reply(self, query: zenoh.Query, obj: BaseModel) -> None:
         try:
@@ -427,190 +584,303 @@ class SaroaService:
         except Exception as exc:
             self.errors.append(f"reply: {exc!r}")
 
-    def _reply_err(self, query: zenoh.Query, err: api.ErrorReply) -> None:
+    def _reply_err(self, query: zenoh.Query, error: str, message: str) -> None:
+        code = error if error in ERROR_CODES else "internal"
+        err = api.ErrorReply(error=code, message=message)
         try:
             query.reply_err(err.model_dump_json().encode())
         except Exception as exc:
             self.errors.append(f"reply_err: {exc!r}")
 
-    def _worker(self) -> None:
-        while not self._stop.is_set():
-            work = self._queue.get()
-            if work is None:
+    def _answer(
+        self, rid: int, obj: BaseModel | None = None, *, error: tuple[str, str] | None = None
+    ) -> None:
+        p = self._pending.pop(rid, None)
+        if p is None:
+            return
+        if error is not None:
+            self._reply_err(p.query, *error)
+        elif obj is not None:
+            self._reply(p.query, obj)
+        if error is not None or obj is not None:
+            LOG.info(
+                "%s: %s",
+                p.kind,
+                f"{error[0]}: {error[1]}" if error is not None else _one_line(obj),
+            )
+
+    # ------------------------------------------------------------------ the lifecycle
+    def _lifecycle_loop(self) -> None:
+        while True:
+            event = self._events.get()
+            if event is None:
                 return
             try:
-                reply = self._handle(work.kind, work.payload)
-                if isinstance(reply, api.ErrorReply):
-                    self._reply_err(work.query, reply)
-                else:
-                    self._reply(work.query, reply)
-            except Exception as exc:  # a bug answers the request; the service lives on
-                LOG.exception("request %s failed", work.kind)
-                self._reply_err(work.query, api.ErrorReply(error="internal", message=repr(exc)))
-            finally:
-                del work
+                life, effects = lc.step(self.life, event, time.monotonic())
+                self.life = life
+                for effect in effects:
+                    self._carry_out(effect)
+            except Exception as exc:  # a bug must not silence the service
+                LOG.exception("lifecycle step on %r", event)
+                self.errors.append(f"lifecycle: {exc!r}")
+                rid = getattr(event, "rid", None)
+                if isinstance(rid, int):
+                    self._answer(rid, error=("internal", repr(exc)))
 
-    def _handle(self, kind: str, payload: bytes) -> BaseModel:
-        try:
-            if kind == "plan":
-                req = api.parse_payload(payload, api.PlanRequest)
-                self._journal("request", kind=kind, request=req.model_dump())
-                _, response = self.plan(req)
-                return response
-            if kind == "execute":
-                ereq = api.parse_payload(payload, api.ExecuteRequest)
-                self._journal("request", kind=kind, request=ereq.model_dump())
-                return self.execute(ereq)
-            creq = api.parse_payload(payload, api.CommandRequest)
-            self._journal("request", kind=kind, request=creq.model_dump())
-            if kind == "recover":
-                return self.recover()
-            if kind == "resume":
-                return self.resume()
-            return self._command(kind)
-        except api.PayloadError as exc:
-            self._journal("request", kind=kind, rejected=exc.reply.message)
-            return exc.reply
-        except StateStale as exc:
-            return api.ErrorReply(error="state_stale", message=str(exc))
-        except OffPivot as exc:
-            return api.ErrorReply(error="faulted", message=str(exc))
-        except BadInput as exc:
-            err = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
-            return api.ErrorReply(error=err, message=str(exc))
+    def _carry_out(self, effect: lc.Effect) -> None:
+        if isinstance(effect, lc.QuickStop):
+            self._estop_first(effect.reason)
+        elif isinstance(effect, lc.Reply):
+            self._reply_effect(effect)
+        elif isinstance(effect, lc.Journal):
+            self._journal(effect.record_type, **dict(effect.fields))
+        elif isinstance(effect, lc.PublishState):
+            if effect.state is OperatingState.ENABLED:
+                self._root_cause_held = False  # cleared: the next trip is a new root cause
+            self._publish_state(effect.state, effect.reason)
+            LOG.info("state %s: %s", effect.state.value, effect.reason)
+        elif isinstance(effect, lc.PublishUpdate):
+            data = self._ops.get(effect.op_id)
+            if data is not None:
+                if effect.phase == "accepted":
+                    data.started_s = time.monotonic()
+                self._on_update(data, effect)
+        elif isinstance(effect, lc.OperationFinal):
+            self._final(effect)
+        elif isinstance(effect, lc.OperationRejected):
+            self._rejected(effect)
+        elif isinstance(effect, lc.Control):
+            self._control_q.put(effect)
+        elif isinstance(effect, lc.Prepare):
+            self._prepare_q.put(effect)
 
-    # ------------------------------------------------------------------ commands
-    def _handle_instant(self, kind: str, payload: bytes) -> BaseModel:
-        try:
-            api.parse_payload(payload, api.CommandRequest)
-        except api.PayloadError as exc:
-            return exc.reply
-        if kind == "state":
-            return self.snapshot()
-        self._journal("request", kind=kind)
-        return self._command(kind)
-
-    def _command(self, kind: str) -> api.CommandResponse:
-        assert self.rig is not None and self._shell is not None
-        drv = self.rig.driver
-        op = self._operation
-        running = op is not None and op.result is None
-        if kind == "cancel":
-            if not running:
-                return self._cmd(False, "no operation is running")
-            assert op is not None
-            ok, what = self._end_operation(op, "cancelled by request")
-            return self._cmd(ok, f"{op.operation_id}: {what}")
-        if kind == "pause":
-            if not running:
-                return self._cmd(False, "no operation is running")
-            assert op is not None
-            if op.paused:
-                return self._cmd(False, f"operation {op.operation_id} is already paused")
-            if op.plan.kind == "realign":
-                return self._cmd(False, "a realignment cannot be paused: cancel or estop it")
-            if not op.execution.pause("paused by request"):
-                return self._cmd(
-                    False,
-                    f"too late to pause {op.operation_id}: its last setpoint is out, or it is "
-                    "already stopping",
-                )
-            return self._cmd(True, f"controlled stop of {op.operation_id} to pause requested")
-        if kind == "estop":
-            drv.quick_stop()  # the monitor latches on the next check (drives not enabled)
-            self._set_state(
-                OperatingState.FAULT, "emergency stop: quick stop commanded; send reset to recover"
+    def _reply_effect(self, r: lc.Reply) -> None:
+        if r.error is not None:
+            self._answer(r.rid, error=(r.error, r.reason))
+            return
+        if r.kind == "execute":
+            plan = self._responses.pop(f"rid:{r.rid}", None)
+            self._answer(
+                r.rid,
+                api.ExecuteResponse(
+                    accepted=r.ok,
+                    operation_id=r.op_id if r.ok else None,
+                    reason=r.reason,
+                    plan=plan,
+                ),
             )
-            if running:
-                assert op is not None
-                self._end_operation(op, "emergency stop requested", quick=True)
-            return self._cmd(True, "quick stop commanded")
-        if running:
-            return self._cmd(False, f"busy with operation {op.operation_id if op else ''}")
-        if kind == "enable":
-            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
-            if not res.ok:
-                return self._cmd(False, res.reason)
-            wait_for_feedback(self.rig)
-            if self._shell.monitor.latched:
-                cause = self._shell.monitor.cause
-                self._set_state(
-                    OperatingState.FAULT,
-                    "enabled, holding; safety latched: "
-                    f"{cause.reason if cause else 'unknown'}; send reset",
-                )
-            else:
-                self._set_state(OperatingState.ENABLED, "enabled, holding position")
-            return self._cmd(True, res.reason)
-        if kind == "disable":
-            res = drv.disable()
-            self._set_state(OperatingState.DISABLED, "drives disabled")
-            self._closed_recorders.clear()  # nothing moves now: a pause is harmless
-            return self._cmd(res.ok, res.reason)
-        if kind == "reset":
-            return self._reset()
-        return self._cmd(False, f"unknown command {kind}")
+            return
+        self._answer(
+            r.rid,
+            api.CommandResponse(
+                ok=r.ok, reason=r.reason, operating_state=self.life.operating_state.value
+            ),
+        )
 
-    def _reset(self) -> api.CommandResponse:
-        assert self.rig is not None and self._shell is not None
-        drv = self.rig.driver
-        from drivers.canopen_driver import Lifecycle
-
-        if drv.lifecycle is not Lifecycle.ACTIVE:
-            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
-            if not res.ok:
-                return self._cmd(False, f"cannot re-enable the drives: {res.reason}")
-        wait_for_feedback(self.rig)
-        _wait_at_rest(self.rig, 3.0)
-        rr = self._shell.reset(current_state(self.rig), drv.drive_status(), time.monotonic())
-        if not rr.ok:
-            return self._cmd(False, rr.reason)
-        self._set_state(OperatingState.ENABLED, "reset: enabled, holding position")
-        return self._cmd(True, rr.reason)
-
-    def recover(self) -> BaseModel:
-        """Realign the forceps axis through the port after a stop left it off, then reset.
-
-        A quick stop brakes each drive on its own ramp, so the arm can stop with the pivot
-        error over its hard limit, and ``reset`` refuses. ``recover`` plans the short move
-        back onto the pivot constraint (:func:`planning.realign.plan_realignment`, at a
-        quarter of the limits), preflights it (:func:`safety.realign.preflight_realignment`:
-        every normal check, the pivot limit widened only to the starting error, the error
-        never rising), clears the latch under those limits only if every other input is
-        clean and the arm is at rest (the evidence ``reset`` needs), and streams it under a
-        monitor of its own. It is an operation like an execution (``operation/<id>``,
-        cancel, estop). When it ends aligned, a monitor with the normal limits is reset and
-        the arm is ENABLED; otherwise the arm is FAULT, latched. Answers at once with
-        accepted and an operation id, or rejected with the reason.
-        """
-        assert self.rig is not None and self._shell is not None
-        op = self._operation
-        if op is not None and op.result is None:
-            return api.ErrorReply(error="busy", message=f"operation {op.operation_id} is running")
-        if self._state is OperatingState.DISABLED:
-            return api.ErrorReply(error="faulted", message="drives disabled: send enable")
-        drv = self.rig.driver
-        from drivers.canopen_driver import Lifecycle
-
-        if drv.lifecycle is not Lifecycle.ACTIVE:
-            res = drv.enable(timeout_s=self.settings.bus.enable_timeout_s)
-            if not res.ok:
-                return api.ErrorReply(
-                    error="faulted", message=f"cannot re-enable the drives: {res.reason}"
-                )
-        wait_for_feedback(self.rig)
-        _wait_at_rest(self.rig, 3.0)
-        m = current_state(self.rig)
-        if not m.ok:
-            wait = f"{CURRENT_STATE_WAIT_S:.1f} s"
-            return api.ErrorReply(
-                error="state_stale", message=f"no valid measured state within {wait} ({m.reason})"
+    def _on_update(self, data: OpData, u: lc.PublishUpdate) -> None:
+        t_op = time.monotonic() - data.started_s
+        if u.phase == "paused":
+            tau = data.pause_tau_s or 0.0
+            seg = data.trajectory
+            if seg is not None:
+                frac = min(tau / max(seg.duration_s, 1e-9), 1.0)
+                data.done_fraction += (1.0 - data.done_fraction) * frac
+            data.progress = data.done_fraction
+            self._journal(
+                "operation_pause_point",
+                operation_id=data.op_id,
+                progress=data.progress,
+                trajectory_time_s=tau,
+                hold_joints_rad=[float(v) for v in data.pause_q_rad]
+                if data.pause_q_rad is not None
+                else None,
             )
-        shell = self._shell
-        ctx = next((c for c in self._contexts.values() if c.scene is shell.scene), None)
-        if ctx is None:
-            return api.ErrorReply(error="internal", message="no planning context for the monitor")
-        q0 = np.asarray(m.q_rad, dtype=np.float64)
+        if data.recorder is not None:
+            data.recorder.log_operating_state(t_op, u.phase, u.reason)
+        self._put_update(data, u.phase, reason=u.reason)
+
+    # ------------------------------------------------------------------ operations end
+    def _final(self, f: lc.OperationFinal) -> None:
+        with self._lock:
+            data = self._ops.pop(f.op_id, None)
+        if data is None:
+            return
+        summary: dict[str, Any] = {}
+        if data.summaries:
+            summary = merge_summaries(data.summaries)
+        summary.update(outcome=f.result, reason=f.reason)
+        rec_path = str(data.recorder.path) if data.recorder and data.recorder.path else None
+        rec_err = data.recording_error or _recording_error(data.recorder)
+        self._journal(
+            "operation_result",
+            operation_id=f.op_id,
+            kind=f.kind.value,
+            result=f.result,
+            reason=f.reason,
+            safety_event=data.trip,
+            safety_findings=list(data.findings),
+            summary=summary,
+            recording=rec_path,
+            recording_error=rec_err,
+        )
+        event_msg = _event_msg(data.trip) if data.trip is not None else None
+        if data.recorder is not None:
+            t_op = time.monotonic() - data.started_s
+            if data.trip is not None:
+                data.recorder.log_safety_event(t_op, str(data.trip.get("reason", "")), "ERROR")
+            data.recorder.log_operating_state(t_op, f.result, f.reason)
+        data.progress = 1.0 if f.result == "succeeded" else data.progress
+        self._put_update(
+            data,
+            "final",
+            result=f.result,
+            reason=f.reason,
+            safety_event=event_msg,
+            metrics={
+                **summary,
+                "max_pivot_error_mm": data.max_pivot_error_mm,
+                "min_clearance_mm": data.min_clearance_mm
+                if np.isfinite(data.min_clearance_mm)
+                else None,
+                "recording": rec_path,
+                "recording_error": rec_err,
+                "kind": f.kind.value,
+                "segments": data.segment,
+                "operating_state": self.life.operating_state.value,
+                "operating_state_reason": self.life.reason,
+            },
+        )
+        LOG.info("operation %s %s: %s", f.op_id, f.result, f.reason)
+        data.close_at_s = time.monotonic() + RECORD_AFTER_STOP_S
+        with self._lock:
+            self._closing.append(data)
+
+    def _rejected(self, r: lc.OperationRejected) -> None:
+        with self._lock:
+            data = self._ops.pop(r.op_id, None)
+        self._journal("operation_result", operation_id=r.op_id, result="rejected", reason=r.reason)
+        if data is None:
+            return
+        if data.kind is lc.OpKind.REALIGN:
+            self._control_q.put("restore_monitor")  # its widened monitor may be in place
+        if data.recorder is not None:
+            data.recorder.log_operating_state(0.0, "rejected", r.reason)
+            data.close_at_s = time.monotonic()
+            with self._lock:
+                self._closing.append(data)
+
+    def _close_recording(self, data: OpData) -> None:
+        rec, data.recorder = data.recorder, None
+        if rec is None:
+            return
+        try:
+            rec.close()
+        except Exception as exc:
+            self.errors.append(f"recording close: {exc!r}")
+
+    # ------------------------------------------------------------------ preparing
+    def _prepare_loop(self) -> None:
+        while True:
+            job = self._prepare_q.get()
+            if job is None:
+                return
+            try:
+                event = self._prepare(job)
+            except StateStale as exc:
+                event = lc.Prepared(job.op_id, False, str(exc), error="state_stale")
+            except OffPivot as exc:
+                event = lc.Prepared(job.op_id, False, str(exc), error="faulted")
+            except BadInput as exc:
+                code = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
+                event = lc.Prepared(job.op_id, False, str(exc), error=code)
+            except Exception as exc:
+                LOG.exception("preparing %s", job.op_id)
+                event = lc.Prepared(job.op_id, False, repr(exc), error="internal")
+            self._post(event)
+
+    def _prepare(self, job: lc.Prepare) -> lc.Prepared:
+        if job.what == "execute":
+            return self._prepare_execute(job)
+        if job.what == "recover":
+            return self._prepare_recover(job)
+        return self._prepare_resume(job)
+
+    def _prepare_execute(self, job: lc.Prepare) -> lc.Prepared:
+        p = self._pending.get(job.rid)
+        body = p.body if p is not None else None
+        if not isinstance(body, api.ExecuteRequest):
+            return lc.Prepared(job.op_id, False, "the request is gone", error="internal")
+        self._wait_at_rest(AT_REST_WAIT_S)  # after a preemption: plan from where it stopped
+        if body.plan is not None:
+            stored, response = self.plan(body.plan)
+            self._responses[f"rid:{job.rid}"] = response
+            if stored is None:
+                return lc.Prepared(job.op_id, False, response.reason)
+        else:
+            found = self._plans.get(body.plan_id or "")
+            if found is None:
+                return lc.Prepared(job.op_id, False, f"no plan {body.plan_id!r}", error="not_found")
+            stored = found
+            self._responses[f"rid:{job.rid}"] = stored.response
+        ctx = stored.ctx
+        data = OpData(job.op_id, lc.OpKind.MOVE, ctx, plan=stored, plan_response=stored.response)
+        why = self._monitor_for(ctx, stored.request.scene)
+        if why is not None:
+            return lc.Prepared(job.op_id, False, why, error="faulted")
+        traj = stored.trajectory
+        st = self._measured("start")
+        pre = preflight(
+            traj, ctx.kin, ctx.scene, self._limits(), st.measured_q_rad, time.monotonic()
+        )
+        if not pre.ok:
+            return lc.Prepared(job.op_id, False, f"preflight: {pre.reason}")
+        data.trajectory = traj
+        data.spec = self._segment_spec(job.op_id, 1, traj)
+        data.recorder = self._recorder(job.op_id, ctx, stored, traj)
+        with self._lock:
+            self._ops[job.op_id] = data
+        return lc.Prepared(
+            job.op_id, True, f"{traj.duration_s:.2f} s trajectory", duration_s=traj.duration_s
+        )
+
+    def _limits(self) -> Any:
+        return production_limits(self.settings.control_period_s, self.settings.tip_speed_max_mm_s)
+
+    def _segment_spec(
+        self, op_id: str, segment: int, traj: Trajectory, *, realign: bool = False
+    ) -> SegmentSpec:
+        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+        return SegmentSpec(
+            segment_id=f"{op_id}.{segment}",
+            q_rad=np.asarray(traj.q_rad, dtype=np.float64),
+            qdd_max_rad_s2=qdd_max,
+            control_period_s=traj.control_period_s,
+            qd_rad_s=np.asarray(traj.qd_rad_s, dtype=np.float64),
+            realignment=realign,
+        )
+
+    def _monitor_for(self, ctx: PlanningContext, scene: str) -> str | None:
+        """Put the monitor of ``scene`` in place if another one is; why not, or None."""
+        st = self._status_now()
+        arg = self._scene_arg(scene)
+        if st.monitor_scene == arg and not st.monitor_realignment:
+            return None
+        assert self.control is not None
+        res = self.control.configure_monitor(
+            MonitorSpec(arg, tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s)
+        )
+        if not res.ok:
+            return f"monitor for scene {scene!r}: {_result_text(res)}"
+        self._monitor_scene = arg
+        return None
+
+    def _prepare_recover(self, job: lc.Prepare) -> lc.Prepared:
+        st = self._wait_at_rest(AT_REST_WAIT_S)
+        if not (st.alive and st.feedback_ok):
+            raise StateStale(f"recover: no valid measured state ({st.feedback_reason})")
+        scene = self._monitor_scene_name(st)
+        ctx = self._context(scene)
+        q0 = np.asarray(st.measured_q_rad, dtype=np.float64)
         plan = plan_realignment(
             q0,
             ctx.kin,
@@ -619,125 +889,167 @@ class SaroaService:
             tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
         )
         if plan.status is RealignStatus.NOT_NEEDED:
-            then = "; send reset" if shell.monitor.latched else ""
-            return api.ExecuteResponse(accepted=False, reason=f"{plan.reason}{then}")
+            then = "; send reset" if st.monitor_latched else ""
+            return lc.Prepared(job.op_id, False, f"{plan.reason}{then}")
         if not plan.ok or plan.trajectory is None:
-            return api.ExecuteResponse(accepted=False, reason=plan.reason)
-        now = time.monotonic()
+            return lc.Prepared(job.op_id, False, plan.reason)
+        traj = plan.trajectory
         pre, run_limits = preflight_realignment(
-            plan.trajectory, ctx.kin, ctx.scene, shell.limits, q0, now
+            traj, ctx.kin, ctx.scene, self._limits(), q0, time.monotonic()
         )
         if not pre.ok or run_limits is None:
-            self._journal("operation_result", kind="realign", result="rejected", reason=pre.reason)
-            return api.ExecuteResponse(accepted=False, reason=f"preflight: {pre.reason}")
-        realign_shell = SafetyShell(
-            ctx.kin,
-            ctx.scene,
-            run_limits,
-            t_s=now,
-            on_event=self._on_safety_event,
-            realignment=True,
-        )
-        rr = realign_shell.reset(m, drv.drive_status(), now)
-        if not rr.ok:
-            return api.ExecuteResponse(
-                accepted=False, reason=f"cannot start the realignment: {rr.reason}"
+            return lc.Prepared(job.op_id, False, f"preflight: {pre.reason}")
+        assert self.control is not None
+        res = self.control.configure_monitor(
+            MonitorSpec(
+                self._scene_arg(scene),
+                tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+                realignment_pivot_error_start_mm=plan.pivot_error_start_mm,
             )
-        empty = np.zeros((0, 5))
-        stored = StoredPlan(
-            f"realign-{uuid.uuid4().hex[:8]}",
-            None,
-            ctx,
-            plan.trajectory,
-            None,
-            plan,
-            empty,
-            np.zeros((0, 2), dtype=np.int_),
-            kind="realign",
         )
+        if not res.ok:
+            return lc.Prepared(
+                job.op_id, False, f"cannot start the realignment: {_result_text(res)}"
+            )
+        data = OpData(job.op_id, lc.OpKind.REALIGN, ctx, realign_reason=plan.reason)
+        data.trajectory = traj
+        data.spec = self._segment_spec(job.op_id, 1, traj, realign=True)
+        if self.settings.record:
+            data.recorder = self._recorder(job.op_id, ctx, None, traj)
+        with self._lock:
+            self._ops[job.op_id] = data
         self._journal(
             "realign",
+            operation_id=job.op_id,
             strategy=plan.strategy,
             pivot_error_start_mm=plan.pivot_error_start_mm,
             tip_shift_max_mm=plan.tip_shift_max_mm,
             pivot_limit_mm=run_limits.pivot_error_hard_mm,
         )
-        with self._lock:
-            if self._shell is not shell:
-                return api.ErrorReply(error="busy", message="the monitor changed meanwhile")
-            self._shell = realign_shell
-            try:
-                reply = self._start_operation(stored)
-            except BaseException:
-                self._shell = shell  # nothing moved: the normal monitor stays
-                raise
-            if not (isinstance(reply, api.ExecuteResponse) and reply.accepted):
-                self._shell = shell
-                return reply
-        return reply.model_copy(update={"reason": f"accepted: realignment: {plan.reason}"})
-
-    def _end_realignment(self, op: Operation, res: ExecutionResult, normal: SafetyShell) -> None:
-        """After a realignment: ``normal`` (the monitor with the normal limits that
-        :meth:`_finish_operation` installed, latched) is reset if the arm ended aligned."""
-        assert self.rig is not None
-        drv = self.rig.driver
-        if res.outcome is not Outcome.SUCCEEDED:
-            why = f"realignment {res.outcome.value}: {res.reason}; send recover or reset"
-            self._set_state(OperatingState.FAULT, why)
-            return
-        _wait_at_rest(self.rig, 2.0)
-        m = drv.read_state()
-        rr = normal.reset(m, drv.drive_status(), time.monotonic())
-        if rr.ok:
-            q = np.asarray(m.q_rad, dtype=np.float64)[None, :]
-            pivot = float(op.plan.ctx.kin.pivot_error_mm(q)[0])
-            self._set_state(
-                OperatingState.ENABLED,
-                f"realigned (pivot error {pivot:.3f} mm); reset: enabled, holding position",
-            )
-        else:
-            self._set_state(OperatingState.FAULT, f"realigned, but reset refused: {rr.reason}")
-
-    def _cmd(self, ok: bool, reason: str) -> api.CommandResponse:
-        return api.CommandResponse(ok=ok, reason=reason, operating_state=self._state.value)
-
-    def snapshot(self) -> api.StateSnapshot:
-        """The ``state`` reply."""
-        assert self.rig is not None and self._shell is not None
-        m = self.rig.driver.read_state()
-        op = self._operation
-        sp = None
-        if op is not None and op.execution.last_setpoint is not None:
-            sp = [float(v) for v in op.execution.last_setpoint]
-        ev = self._last_event
-        return api.StateSnapshot(
-            operating_state=self._state.value,
-            reason=self._state_reason,
-            t_s=time.monotonic(),
-            measured_joints_rad=[float(v) if np.isfinite(v) else None for v in m.q_rad],
-            setpoint_joints_rad=sp,
-            operation_id=op.operation_id if op is not None and op.result is None else None,
-            fault_latched=self._shell.monitor.latched,
-            last_safety_event=_event_msg(ev) if ev is not None else None,
+        return lc.Prepared(
+            job.op_id, True, f"realignment: {plan.reason}", duration_s=traj.duration_s
         )
 
-    # ------------------------------------------------------------------ plan / execute
+    def _monitor_scene_name(self, st: ControlStatus) -> str:
+        """The scene name the current monitor checks (a file path maps back to its name)."""
+        for name, path in self.settings.scene_files.items():
+            if str(path) == st.monitor_scene:
+                return name
+        return st.monitor_scene if st.monitor_scene in BUILTIN_SCENES else "bladder"
+
+    def _prepare_resume(self, job: lc.Prepare) -> lc.Prepared:
+        data = self._ops.get(job.op_id)
+        if data is None or data.plan is None or data.trajectory is None:
+            return lc.Prepared(job.op_id, False, "no such paused operation", error="not_found")
+        if data.pause_q_rad is None or data.pause_tau_s is None:
+            return lc.Prepared(job.op_id, False, "its rest point on the path is unknown")
+        st = self._measured("resume")
+        req = data.plan.request
+        rjob = ResumeJob(
+            scene=req.scene,
+            scene_path=self._scene_file(req.scene),
+            robot=self.robot,
+            trajectory=data.trajectory,
+            tau_s=data.pause_tau_s,
+            q_from_rad=data.pause_q_rad,
+            velocity_scaling=req.velocity_scaling,
+            acceleration_scaling=req.acceleration_scaling,
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        assert self.worker is not None
+        plan = self.worker.submit_resume(rjob).result(timeout=60.0)
+        if plan.status is ResumeStatus.AT_GOAL:
+            goal_q = data.trajectory.q_rad[-1]
+            off_rad = float(np.max(np.abs(np.asarray(st.measured_q_rad) - goal_q)))
+            if off_rad > AT_GOAL_TOLERANCE_RAD:
+                return lc.Prepared(
+                    job.op_id,
+                    False,
+                    f"resume: paused at the goal, but the arm is {off_rad:.4f} rad from it "
+                    f"(> {AT_GOAL_TOLERANCE_RAD} rad); still paused",
+                )
+            return lc.Prepared(job.op_id, True, f"at the goal: {plan.reason}", at_goal=True)
+        if not plan.ok or plan.trajectory is None:
+            return lc.Prepared(job.op_id, False, plan.reason)
+        traj = plan.trajectory
+        pre = preflight(
+            traj, data.ctx.kin, data.ctx.scene, self._limits(), st.measured_q_rad, time.monotonic()
+        )
+        if not pre.ok:
+            return lc.Prepared(job.op_id, False, f"resume preflight: {pre.reason}")
+        data.next_segment = (traj, self._segment_spec(job.op_id, job.segment, traj))
+        return lc.Prepared(job.op_id, True, plan.reason, duration_s=traj.duration_s)
+
+    def _recorder(
+        self, op_id: str, ctx: PlanningContext, stored: StoredPlan | None, traj: Trajectory
+    ) -> OperationRecorder | None:
+        if not self.settings.record:
+            return None
+        rec = OperationRecorder(self.settings.recordings_dir, op_id)
+        try:
+            from planning import cspace
+
+            mesh = cspace.map_boundary(ctx.scene, ctx.kin, 3000)
+            rec.log_scene(ctx.scene, mesh)
+            if stored is not None:
+                rec.log_roadmap(
+                    stored.roadmap_nodes,
+                    stored.roadmap_edges,
+                    space="joint" if stored.request.planner == "joint" else "position",
+                )
+                rec.log_plan(stored.result)
+            rec.log_trajectory(traj.t_s, traj.q_rad, traj.qd_rad_s, traj.qdd_rad_s2)
+        except Exception as exc:  # recording is best effort; the final names a failure
+            self.errors.append(f"recording setup: {exc!r}")
+        return rec
+
+    # ------------------------------------------------------------------ plans
+    def _plan_loop(self) -> None:
+        while True:
+            rid = self._plan_q.get()
+            if rid is None:
+                return
+            p = self._pending.get(rid)
+            if p is None:
+                continue
+            try:
+                body = p.body
+                if isinstance(body, api.ExecuteRequest):  # plan_only
+                    assert body.plan is not None
+                    _, response = self.plan(body.plan)
+                    self._answer(
+                        rid,
+                        api.ExecuteResponse(
+                            accepted=False,
+                            reason="plan_only: planned, not executed"
+                            if response.status == PlanStatus.SUCCESS.value
+                            else response.reason,
+                            plan=response,
+                        ),
+                    )
+                else:
+                    assert isinstance(body, api.PlanRequest)
+                    _, response = self.plan(body)
+                    self._answer(rid, response)
+            except StateStale as exc:
+                self._answer(rid, error=("state_stale", str(exc)))
+            except OffPivot as exc:
+                self._answer(rid, error=("faulted", str(exc)))
+            except BadInput as exc:
+                code = "unknown_scene" if "unknown scene" in str(exc) else "invalid_request"
+                self._answer(rid, error=(code, str(exc)))
+            except Exception as exc:
+                LOG.exception("plan")
+                self._answer(rid, error=("internal", repr(exc)))
+
     def _resolve_q3(
         self, ctx: PlanningContext, target: api.Target | None, label: str
     ) -> FloatArray:
         if target is None:
-            assert self.rig is not None
-            m = current_state(self.rig)
-            if not m.ok:
-                raise StateStale(
-                    f"{label}: no valid measured state within {CURRENT_STATE_WAIT_S:.1f} s "
-                    f"({m.reason})"
-                )
-            q = np.asarray(m.q_rad, dtype=np.float64)
+            st = self._measured(label)
+            q = np.asarray(st.measured_q_rad, dtype=np.float64)
             off_mm = float(ctx.kin.pivot_error_mm(q[None, :])[0])
             if off_mm > REALIGN_DONE_MM:
-                # a plan runs on the pivot constraint (q4, q5 = f, g of q1..q3): from a wrist
-                # off it, the first setpoint would jump the wrist onto it in one cycle
                 raise OffPivot(
                     f"{label}: the measured arm is {off_mm:.3f} mm off the trocar pivot "
                     f"(> {REALIGN_DONE_MM} mm; a quick stop leaves it so): send recover first"
@@ -809,573 +1121,356 @@ class SaroaService:
         )
         with self._lock:
             self._plans[plan_id] = stored
-            while len(self._plans) > 32:
+            while len(self._plans) > PLANS_KEPT:
                 self._plans.popitem(last=False)
         return stored, response
 
-    def execute(self, req: api.ExecuteRequest) -> BaseModel:
-        """Start an execution; answers at once (accepted with an id, or rejected).
-
-        A preempting request first stops the running operation (controlled) and waits for
-        the arm to come to rest, then plans from where the arm really is.
-        """
-        assert self.rig is not None
-        op = self._operation
-        if op is not None and op.result is None:
-            if not req.preempt:
-                what = "paused; send resume, cancel" if op.paused else "running; send cancel"
-                return api.ErrorReply(
-                    error="busy",
-                    message=f"operation {op.operation_id} is {what}, or execute with preempt",
-                )
-            self._stop_operation(op, "preempted by a new request")
-            _wait_at_rest(self.rig, 3.0)
-        if req.plan is not None:
-            stored, response = self.plan(req.plan)
-            if stored is None:
-                return api.ExecuteResponse(accepted=False, reason=response.reason, plan=response)
-            if req.plan.plan_only:
-                return api.ExecuteResponse(
-                    accepted=False, reason="plan_only: planned, not executed", plan=response
-                )
-        else:
-            with self._lock:
-                found = self._plans.get(req.plan_id or "")
-            if found is None:
-                return api.ErrorReply(error="not_found", message=f"no plan {req.plan_id!r}")
-            stored = found
-        if self._state is OperatingState.DISABLED:
-            return api.ErrorReply(error="faulted", message="drives disabled: send enable")
-        current_state(self.rig)  # wait (outside the lock) for a valid sample to preflight from
-        with self._lock:  # no operation may finish (and swap the monitor) in between
-            running = self._operation
-            if running is not None and running.result is None:
-                return api.ErrorReply(
-                    error="busy", message=f"operation {running.operation_id} is running"
-                )
-            assert self._shell is not None
-            if self._shell.monitor.latched:
-                cause = self._shell.monitor.cause
-                return api.ErrorReply(
-                    error="faulted",
-                    message=f"safety latched: {cause.reason if cause else ''}; send reset",
-                )
-            return self._start_operation(stored)
-
-    def _start_operation(self, stored: StoredPlan) -> BaseModel:
-        assert self.rig is not None
-        drv = self.rig.driver
-        ctx = stored.ctx
-        if self._shell is None or self._shell.scene is not ctx.scene:
-            # the monitor follows the scene of the motion; carry the clean state over
-            shell = self._make_shell(ctx)
-            rr = shell.reset(drv.read_state(), drv.drive_status(), time.monotonic())
-            if not rr.ok:
-                return api.ErrorReply(error="faulted", message=rr.reason)
-            self._shell = shell
-        shell = self._shell
-        if shell.realignment != (stored.kind == "realign"):
-            # a realignment's monitor has a widened pivot limit: only its own move runs under it
-            return api.ErrorReply(
-                error="internal", message=f"a {stored.kind} cannot run under this monitor"
-            )
-        m = drv.read_state()
-        pre = shell.preflight(stored.trajectory, m.q_rad, time.monotonic())
-        if not pre.ok:
-            self._journal(
-                "operation_result", plan_id=stored.plan_id, result="rejected", reason=pre.reason
-            )
-            return api.ExecuteResponse(
-                accepted=False, reason=f"preflight: {pre.reason}", plan=stored.response
-            )
-        op_id = uuid.uuid4().hex[:12]
-        recorder = self._recorder(op_id, stored)
-        traj = stored.trajectory
-        extremes = {"max_pivot_error_mm": 0.0, "min_clearance_mm": float("inf")}
-        on_cycle = self._cycle_logger(recorder, ctx.kin, ctx.scene, extremes)
-        execution = Execution(
-            drv,
-            shell,
-            traj.q_rad,
-            traj.control_period_s,
-            shell.stop_ramp_for(traj),
-            on_cycle=on_cycle,
-        )
-        op = Operation(
-            op_id,
-            stored,
-            execution,
-            shell,
-            recorder,
-            time.monotonic(),
-            trips_from=shell.trip_count,
-            extremes=extremes,
-            trajectory=traj,
-            on_cycle=on_cycle,
-        )
-        self._operation = op
-        self._set_state(OperatingState.BUSY, f"executing {op_id}")
-        self._journal(
-            "operation_start",
-            operation_id=op_id,
-            plan_id=stored.plan_id,
-            duration_s=traj.duration_s,
-        )
-        self._put_update(op, "accepted")
-        self._begin_segment(op)
-        return api.ExecuteResponse(
-            accepted=True,
-            operation_id=op_id,
-            reason=f"accepted: {traj.duration_s:.2f} s trajectory",
-            plan=stored.response,
-        )
-
-    def _recorder(self, op_id: str, stored: StoredPlan) -> OperationRecorder | None:
-        if not self.settings.record:
-            return None
-        rec = OperationRecorder(self.settings.recordings_dir, op_id)
-        try:
-            from planning import cspace
-
-            mesh = cspace.map_boundary(stored.ctx.scene, stored.ctx.kin, 3000)
-            rec.log_scene(stored.ctx.scene, mesh)
-            if stored.request is not None:  # a realignment has no roadmap and no path
-                # the planning process's roadmap (building one here would hold the GIL)
-                rec.log_roadmap(
-                    stored.roadmap_nodes,
-                    stored.roadmap_edges,
-                    space="joint" if stored.request.planner == "joint" else "position",
-                )
-                rec.log_plan(stored.result)
-            t = stored.trajectory
-            rec.log_trajectory(t.t_s, t.q_rad, t.qd_rad_s, t.qdd_rad_s2)
-        except Exception as exc:  # recording is best effort
-            self.errors.append(f"recording setup: {exc!r}")
-        return rec
-
-    def _cycle_logger(
-        self,
-        rec: OperationRecorder | None,
-        kin: SaroaKinematics,
-        scene: Any,
-        extremes: dict[str, float],
-    ) -> Any:
-        t_start: list[float] = []
-        model = safety_model(kin, scene)
-
-        def on_cycle(i: int, now_s: float, sp: FloatArray | None, m: MeasuredState) -> None:
-            if not t_start:
-                t_start.append(now_s)
-            if i % 5:  # every 5th cycle: pivot error and clearance from the measured joints
+    # ------------------------------------------------------------------ the control thread
+    def _control_loop(self) -> None:
+        while True:
+            job = self._control_q.get()
+            if job is None:
                 return
-            q = [float(v) for v in m.q_rad]
-            if not all(np.isfinite(q)):
-                return
-            tip, wrist, d = model.arm.forward5(q)
-            pivot = model.arm.pivot_error_mm(wrist, d)
-            clear = min(model.clearance.exact(tip, pivot).values(), default=float("nan"))
-            extremes["max_pivot_error_mm"] = max(extremes["max_pivot_error_mm"], pivot)
-            extremes["min_clearance_mm"] = min(extremes["min_clearance_mm"], clear)
-            if rec is not None:
-                rec.log_cycle(now_s - t_start[0], sp if sp is not None else q, q, pivot, clear)
-
-        return on_cycle
-
-    def _end_operation(
-        self, op: Operation, reason: str, *, quick: bool = False
-    ) -> tuple[bool, str]:
-        """Cancel (``quick``: estop) an operation in whatever phase it is, atomically with
-        respect to ``resume`` and the supervisor (under the service lock): a paused one, or
-        one whose segment has just ended paused, is closed now, cancelled; a running segment
-        gets the stop request, and closes when it ends. (ok, what happened)."""
-        with self._lock:
-            if op.result is not None:
-                return False, f"already ended: {op.result.outcome.value}"
-            seg = op.execution.result
-            if op.paused or (seg is not None and seg.outcome is Outcome.PAUSED):
-                why = f"{reason} while paused"
-                self._finish_operation(op, (Outcome.CANCELLED, why))
-                return True, f"ended ({why})"
-            if seg is not None:
-                return False, f"already ended ({seg.outcome.value}); its final result follows"
-            if quick:
-                op.execution.estop(reason)
-                return True, "quick stop commanded"
-            op.execution.cancel(reason)
-            return True, "controlled stop requested"
-
-    def _begin_segment(self, op: Operation) -> None:
-        """Stream the operation's current segment: the heap frozen (the start-up heap stays
-        frozen after), the streaming loop owning the monitor."""
-        self._freeze: Any = gc_frozen(thaw=False)
-        self._freeze.__enter__()
-        op.shell.begin_motion()
-        try:
-            op.execution.start()
-        except BaseException:
-            op.shell.end_motion()
-            raise
-
-    def _end_segment(self, op: Operation) -> None:
-        """The segment's loop is done: the monitor back to the idle watch, the freeze ended."""
-        op.shell.end_motion()
-        freeze = getattr(self, "_freeze", None)
-        if freeze is not None:
-            freeze.__exit__(None, None, None)
-            self._freeze = None
-
-    def _stop_operation(self, op: Operation, reason: str) -> None:
-        """End a running or paused operation and wait for it: a controlled stop."""
-        self._end_operation(op, reason)
-        if op.result is None:
-            op.execution.wait(15.0)
-            self._finish_operation(op)
-        if op.result is None:  # it paused instead (its pause ramp ended before the cancel)
-            self._end_operation(op, reason)
-
-    def _enter_pause(self, op: Operation, res: ExecutionResult) -> None:
-        """The segment's pause ramp has brought the arm to rest on the path: hold, PAUSED.
-
-        All of it under the service lock, so that a cancel, an estop or a resume on another
-        thread sees either the running segment or the paused operation, never half of each.
-        """
-        with self._lock:
-            if op.result is not None or op.paused or op.execution.result is not res:
-                return
-            seg = op.segment
-            k = res.stop_from_index if res.stop_from_index is not None else len(seg.t_s) - 1
             try:
-                tau, q_hold = op.shell.stop_point(seg, k)
-            except RuntimeError as exc:  # no resume without the rest point: end it
-                why = f"paused, but its rest point on the path is unknown ({exc})"
-                self._finish_operation(op, (Outcome.FAILED, why))
-                return
-            op.done_fraction += (1.0 - op.done_fraction) * min(tau / max(seg.duration_s, 1e-9), 1.0)
-            op.paused, op.pause_tau_s, op.pause_q_rad = True, tau, q_hold
-            op.segment_summaries.append(res.summary(seg.q_rad))
-            self._end_segment(op)  # the supervisor's idle watch guards the hold
-            self._journal(
-                "operation_paused",
-                operation_id=op.operation_id,
-                reason=res.reason,
-                progress=op.progress,
-                trajectory_time_s=tau,
-                hold_joints_rad=[float(v) for v in q_hold],
+                event = self._control_call(job)
+            except Exception as exc:
+                LOG.exception("control call %r", job)
+                call = job.call if isinstance(job, lc.Control) else job
+                op_id = job.op_id if isinstance(job, lc.Control) else None
+                event = lc.ControlDone(call, False, f"internal error: {exc!r}", op_id=op_id)
+            if event is not None:
+                self._post(event)
+
+    def _control_call(self, job: lc.Control | str) -> lc.ControlDone | None:
+        assert self.control is not None
+        c = self.control
+        if isinstance(job, str):  # housekeeping: the normal monitor back after a rejected realign
+            if job == "restore_monitor":
+                st = self._status_now()
+                if st.monitor_realignment:
+                    c.configure_monitor(
+                        MonitorSpec(st.monitor_scene, self.settings.tip_speed_max_mm_s)
+                    )
+            return None
+        if job.call == "enable":
+            res = c.enable(timeout_s=self.settings.bus.enable_timeout_s)
+            st = self._status_now()
+            cause = _cause_reason(st)
+            return lc.ControlDone(
+                "enable",
+                res.ok,
+                _result_text(res) if not res.ok else (cause or res.reason),
+                latched=st.monitor_latched,
             )
-            if op.recorder is not None:
-                op.recorder.log_operating_state(
-                    time.monotonic() - op.started_s, "paused", f"{res.reason} at t={tau:.2f} s"
+        if job.call == "disable":
+            res = c.disable()
+            return lc.ControlDone("disable", res.ok, _result_text(res))
+        if job.call == "reset":
+            if not self._journal("reset_requested"):
+                return lc.ControlDone("reset", False, "journal unavailable: free its storage")
+            res = c.reset()
+            st = self._status_now()
+            return lc.ControlDone(
+                "reset",
+                res.ok,
+                res.reason if res.ok else _result_text(res),
+                latched=res.ok and st.monitor_latched,
+            )
+        if job.call in ("end_realign", "restore_monitor"):
+            st = self._status_now()
+            if job.call == "restore_monitor":
+                if st.monitor_realignment:
+                    c.configure_monitor(
+                        MonitorSpec(st.monitor_scene, self.settings.tip_speed_max_mm_s)
+                    )
+                return lc.ControlDone("restore_monitor", True, "", op_id=job.op_id)
+            pivot = st.pivot_error_mm
+            if not st.monitor_latched and not st.monitor_realignment:
+                return lc.ControlDone(
+                    "end_realign",
+                    True,
+                    f"realigned (pivot error {pivot:.3f} mm); enabled, holding position",
                 )
-            self._set_state(
-                OperatingState.PAUSED,
-                f"operation {op.operation_id} paused at {100 * op.progress:.0f} %, holding on "
-                "the path; send resume or cancel",
+            res = c.reset()
+            return lc.ControlDone(
+                "end_realign",
+                res.ok,
+                f"realigned (pivot error {pivot:.3f} mm); reset: enabled, holding position"
+                if res.ok
+                else _result_text(res),
             )
-            self._put_update(op, "paused", reason=res.reason)
-
-    def _still_paused(self, op: Operation) -> bool:
-        """Re-read under the lock: a cancel, an estop or a trip may have ended it."""
-        return self._operation is op and op.result is None and op.paused
-
-    def resume(self) -> api.CommandResponse | api.ErrorReply:
-        """Continue a paused operation along the rest of its path, re-timed from rest.
-
-        Refused, the operation staying paused, when the monitor is latched, the measured
-        state is stale, the arm is not where the pause left it (the hold tolerance of the
-        preflight's start check), or the remainder fails its timing or preflight.
-        """
-        assert self.rig is not None
-        op = self._operation
-        if op is None or op.result is not None or not op.paused:
-            return self._cmd(False, "no operation is paused")
-        shell = op.shell
-        latched = _latch_reason(shell)
-        if latched is not None:
-            return self._cmd(False, latched)
-        m = current_state(self.rig)
-        if not m.ok:
-            return api.ErrorReply(error="state_stale", message=f"resume: {m.reason}")
-        req = op.plan.request
-        assert req is not None and op.pause_q_rad is not None  # realignments never pause
-        path = self.settings.scene_files.get(req.scene)
-        job = ResumeJob(
-            scene=req.scene,
-            scene_path=str(path) if path else None,
-            robot=self.robot,
-            trajectory=op.segment,
-            tau_s=op.pause_tau_s,
-            q_from_rad=op.pause_q_rad,
-            velocity_scaling=req.velocity_scaling,
-            acceleration_scaling=req.acceleration_scaling,
-            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
-        )
-        assert self.worker is not None
-        plan = self.worker.submit_resume(job).result(timeout=60.0)
-        if plan.status is ResumeStatus.AT_GOAL:
-            goal_q = op.segment.q_rad[-1]
-            off_rad = float(np.max(np.abs(np.asarray(m.q_rad) - goal_q)))
-            if off_rad > AT_GOAL_TOLERANCE_RAD:  # the arm is not where the pause left it
-                return self._cmd(
-                    False,
-                    f"resume: paused at the goal, but the arm is {off_rad:.4f} rad from it "
-                    f"(> {AT_GOAL_TOLERANCE_RAD} rad); still paused",
-                )
-            with self._lock:
-                if not self._still_paused(op):
-                    return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
-                self._finish_operation(op, (Outcome.SUCCEEDED, f"at the goal: {plan.reason}"))
-            return self._cmd(True, f"operation {op.operation_id}: {plan.reason}")
-        if not plan.ok or plan.trajectory is None:
-            return self._cmd(False, f"resume: {plan.reason}; still paused")
-        traj = plan.trajectory
-        drv = self.rig.driver
-        with self._lock:  # a cancel, an estop or a trip may have ended it meanwhile
-            if not self._still_paused(op):
-                return self._cmd(False, f"operation {op.operation_id} ended meanwhile")
-            latched = _latch_reason(shell)
-            if latched is not None:
-                return self._cmd(False, latched)
-            m = drv.read_state()
-            if not m.ok:
-                return api.ErrorReply(error="state_stale", message=f"resume: {m.reason}")
-            pre = shell.preflight(traj, m.q_rad, time.monotonic())
-            if not pre.ok:
-                return self._cmd(False, f"resume preflight: {pre.reason}; still paused")
-            op.execution = Execution(
-                drv,
-                shell,
-                traj.q_rad,
-                traj.control_period_s,
-                shell.stop_ramp_for(traj),
-                on_cycle=op.on_cycle,
+        data = self._ops.get(job.op_id or "")
+        if data is None:
+            return lc.ControlDone(
+                job.call, False, f"operation {job.op_id} is gone", op_id=job.op_id
             )
-            op.trajectory, op.paused, op.pause_q_rad = traj, False, None
-            op.segments += 1
-            self._set_state(OperatingState.BUSY, f"executing {op.operation_id} (resumed)")
-            self._journal(
-                "operation_resumed",
-                operation_id=op.operation_id,
-                segment=op.segments,
-                duration_s=traj.duration_s,
-                reason=plan.reason,
+        seg_id = f"{data.op_id}.{data.segment}"
+        if job.call == "start":
+            return self._start(data)
+        if job.call == "pause":
+            res = c.pause(seg_id)
+            why = (
+                f"controlled stop of {data.op_id} to pause requested"
+                if res.ok
+                else (f"too late to pause {data.op_id}: {res.reason}")
             )
-            if op.recorder is not None:
-                t_op = time.monotonic() - op.started_s
-                op.recorder.log_operating_state(t_op, "resumed", plan.reason)
-                op.recorder.log_trajectory(  # where the rest of the path now runs, in time
+            return lc.ControlDone("pause", res.ok, why, op_id=job.op_id)
+        if job.call == "cancel":
+            res = c.cancel(seg_id)
+            why = (
+                f"{data.op_id}: controlled stop requested"
+                if res.ok
+                else f"{data.op_id}: {res.reason}"
+            )
+            return lc.ControlDone("cancel", res.ok, why, op_id=job.op_id)
+        return lc.ControlDone(job.call, False, f"unknown control call {job.call}", op_id=job.op_id)
+
+    def _start(self, data: OpData) -> lc.ControlDone:
+        """Start the operation's prepared segment (a resume's remainder: the next one)."""
+        assert self.control is not None
+        nxt = data.next_segment
+        spec = nxt[1] if nxt is not None else data.spec
+        traj = nxt[0] if nxt is not None else data.trajectory
+        assert spec is not None and traj is not None
+        res = self.control.start_segment(spec)
+        if not res.ok:
+            return lc.ControlDone("start", False, _result_text(res), op_id=data.op_id)
+        if nxt is not None:  # the remainder is the segment now
+            data.trajectory, data.spec, data.next_segment = traj, spec, None
+            data.segment = int(spec.segment_id.rpartition(".")[2])
+            data.pause_q_rad = data.pause_tau_s = None
+            if data.recorder is not None:
+                t_op = time.monotonic() - data.started_s
+                data.recorder.log_trajectory(
                     traj.t_s + t_op,
                     traj.q_rad,
                     traj.qd_rad_s,
                     traj.qdd_rad_s2,
-                    entity=f"trajectory/segment_{op.segments}",
+                    entity=f"trajectory/segment_{data.segment}",
                 )
-            self._begin_segment(op)
-        self._put_update(op, "resumed", reason=plan.reason)
-        return self._cmd(True, f"resumed {op.operation_id}: {plan.reason}")
-
-    def _finish_operation(self, op: Operation, end: tuple[Outcome, str] | None = None) -> None:
-        """Close the operation with its segment's result (or ``end``'s outcome and reason
-        instead: a paused operation cancelled, or resumed at the goal, or tripped while
-        paused). A segment that ended PAUSED does not close it: it pauses."""
-        normal: SafetyShell | None = None
-        with self._lock:
-            res = op.execution.result
-            if res is not None and res.outcome is Outcome.PAUSED and end is None:
-                self._enter_pause(op, res)
-                return
-        with self._lock:  # once, from whichever thread sees the end first
-            if op.result is not None:
-                return
-            res = op.execution.result
-            if res is None:
-                return
-            if end is not None:
-                res = dataclasses.replace(res, outcome=end[0], reason=end[1])
-            if op.plan.kind == "realign":
-                # the relaxed monitor goes before anything can start under it: a normal
-                # monitor, latched (it comes up holding) until _end_realignment resets it
-                normal = self._make_shell(op.plan.ctx)
-                self._shell = normal
-            op.result = res
-        self._end_segment(op)
-        first = op.shell.first_trip(op.trips_from)  # this operation's, not an earlier one's
-        trip = first.to_json() if first is not None else None
-        parts = list(op.segment_summaries)
-        if not op.paused:  # the last segment ran to its end (a paused one is in already)
-            parts.append(res.summary(op.segment.q_rad))
-        summary = {**merge_summaries(parts), "outcome": res.outcome.value, "reason": res.reason}
-        self._journal(
-            "operation_result",
-            operation_id=op.operation_id,
-            kind=op.plan.kind,
-            result=res.outcome.value,
-            reason=res.reason,
-            safety_event=trip,
-            safety_findings=[e.to_json() for e in op.shell.first_trip_findings(op.trips_from)],
-            summary=summary,
-        )
-        if op.recorder is not None:
-            try:
-                if trip is not None:
-                    op.recorder.log_safety_event(
-                        time.monotonic() - op.started_s, str(trip["reason"]), "ERROR"
-                    )
-                op.recorder.log_operating_state(
-                    time.monotonic() - op.started_s, res.outcome.value, res.reason
-                )
-                op.recorder.close()
-            except Exception as exc:
-                self.errors.append(f"recording close: {exc!r}")
-            # dropped only while the drives are disabled (see OperationRecorder.close)
-            self._closed_recorders.append(op.recorder)
-        event_msg = None
-        if first is not None:
-            event_msg = _event_msg(first)
-            self._publish("safety", event_msg)
-            self._journal("safety_event", event=trip)
-        # the state first, so that a client that sees the final update sees the state after it
-        if normal is not None:
-            self._end_realignment(op, res, normal)
-        elif res.outcome is Outcome.STOPPED_BY_SAFETY:
-            self._set_state(OperatingState.FAULT, f"stopped by safety: {res.reason}; send reset")
-        elif self._state in (OperatingState.BUSY, OperatingState.PAUSED):
-            self._set_state(
-                OperatingState.ENABLED, f"operation {op.operation_id} {res.outcome.value}; holding"
-            )
-        self._put_update(
-            op,
-            "final",
-            result=res.outcome.value,
-            reason=res.reason,
-            safety_event=event_msg,
-            metrics={
-                **summary,
-                **op.extremes,
-                "recording": str(op.recorder.path) if op.recorder else None,
-                "kind": op.plan.kind,
-                "segments": op.segments,
-                "operating_state": self._state.value,
-                "operating_state_reason": self._state_reason,
-            },
+        return lc.ControlDone(
+            "start", True, f"{traj.duration_s:.2f} s trajectory", op_id=data.op_id
         )
 
-    # ------------------------------------------------------------------ supervisor
-    def _supervisor(self) -> None:
+    # ------------------------------------------------------------------ telemetry
+    def _telemetry_loop(self) -> None:
         period = self.settings.state_period_s
         next_t = time.monotonic()
         while not self._stop.is_set():
             try:
-                self._supervise_once()
+                self._telemetry_once()
             except Exception as exc:
-                self.errors.append(f"supervisor: {exc!r}")
-                LOG.exception("supervisor")
+                self.errors.append(f"telemetry: {exc!r}")
+                LOG.exception("telemetry")
             next_t += period
             self._stop.wait(max(next_t - time.monotonic(), 0.0))
 
-    def _supervise_once(self) -> None:
-        assert self.rig is not None and self._shell is not None
-        m = self.rig.driver.read_state()
+    def _telemetry_once(self) -> None:
+        assert self.control is not None
+        events = self.control.events()
+        batch = self.control.telemetry()
+        st = self._status_now()
+        if len(batch):
+            self._on_telemetry(batch)
+        for ev in events:
+            self._on_control_event(ev)
         now = time.monotonic()
-        self._publish(
-            "measured_js",
-            api.JointStateMsg(
-                t_s=now,
-                position_rad=[float(v) if np.isfinite(v) else None for v in m.q_rad],
-                velocity_rad_s=[float(v) for v in m.qd_rad_s] if m.qd_known else None,
-            ),
-        )
-        op = self._operation
-        if op is not None and op.result is None and op.paused:
-            # holding on the path: the monitor watches as when idle; a trip ends it
-            dec = self._shell.watch_idle(m, self.rig.driver.drive_status(), time.monotonic)
-            if dec is not None and (dec.action.value >= 1 or self._shell.monitor.latched):
-                if dec.action.value >= 2:
-                    self.rig.driver.quick_stop()
-                self._finish_operation(
-                    op, (Outcome.STOPPED_BY_SAFETY, f"while paused: {dec.reason}")
-                )
-            return
-        if op is not None and op.result is None:
-            sp = op.execution.last_setpoint
-            if sp is not None:
+        if now - self._last_js_s >= self.settings.state_period_s:
+            self._last_js_s = now
+            self._publish(
+                "measured_js",
+                api.JointStateMsg(
+                    t_s=st.measured_t_s if np.isfinite(st.measured_t_s) else now,
+                    position_rad=[float(v) if np.isfinite(v) else None for v in st.measured_q_rad],
+                    velocity_rad_s=[float(v) for v in st.measured_qd_rad_s]
+                    if st.qd_known
+                    else None,
+                ),
+            )
+            if st.last_setpoint_rad is not None and st.segment_id is not None:
                 self._publish(
-                    "setpoint_js", api.JointStateMsg(t_s=now, position_rad=[float(v) for v in sp])
+                    "setpoint_js",
+                    api.JointStateMsg(
+                        t_s=now, position_rad=[float(v) for v in st.last_setpoint_rad]
+                    ),
                 )
-            if op.execution.result is not None:
-                self._finish_operation(op)
-            elif now - op.last_progress_s >= self.settings.progress_period_s:
-                op.last_progress_s = now
-                self._put_update(op, "progress", t_s=now)
-        elif self._state in (OperatingState.ENABLED, OperatingState.FAULT):
-            # idle: the monitor still watches the arm (EMCY, heartbeat, drift while holding);
-            # its time is read under the monitor's lock (a reset in the worker may have
-            # stepped it since `now`), and a motion that has begun owns it
-            dec = self._shell.watch_idle(m, self.rig.driver.drive_status(), time.monotonic)
-            if dec is None:
-                return
-            if dec.action.value >= 2 and self._state is OperatingState.ENABLED:
-                self.rig.driver.quick_stop()
-                self._set_state(OperatingState.FAULT, f"while holding: {dec.reason}")
+        op = self.life.op
+        if op is not None and op.phase is lc.OpPhase.RUNNING:
+            data = self._ops.get(op.op_id)
+            if data is not None and st.segment_id == f"{op.op_id}.{data.segment}":
+                data.progress = (
+                    data.done_fraction + (1.0 - data.done_fraction) * st.segment_progress
+                )
+                if now - data.last_progress_s >= self.settings.progress_period_s:
+                    data.last_progress_s = now
+                    self._put_update(data, "progress")
+        with self._lock:
+            due = [d for d in self._closing if d.close_at_s is not None and now >= d.close_at_s]
+            self._closing = [d for d in self._closing if d not in due]
+        for d in due:
+            self._close_recording(d)
+
+    def _on_telemetry(self, b: TelemetryBatch) -> None:
+        ids = b.segment_id
+        with self._lock:
+            targets = list(self._ops.values()) + list(self._closing)
+        ids = ids.astype(str)
+        idle = ids == ""
+        for data in targets:
+            sel = np.char.startswith(ids, f"{data.op_id}.")
+            if data.close_at_s is not None or data.op_id in self._ops:
+                # while paused, and for RECORD_AFTER_STOP_S after its stop: the idle rows too
+                sel = sel | idle
+            mine = np.flatnonzero(sel)
+            if mine.size == 0 or data.started_s <= 0.0:
+                continue
+            if data.op_id in self._ops:
+                piv = b.pivot_error_mm[mine]
+                piv = piv[np.isfinite(piv)]
+                if piv.size:
+                    data.max_pivot_error_mm = max(data.max_pivot_error_mm, float(np.max(piv)))
+                clear = self._clearance(data, b.measured_rad[mine[:: max(mine.size // 10, 1)]])
+                if clear is not None:
+                    data.min_clearance_mm = min(data.min_clearance_mm, clear)
+            if data.recorder is not None:
+                t0 = data.started_s
+                for i in mine:
+                    q = b.measured_rad[i]
+                    if not np.all(np.isfinite(q)):
+                        continue
+                    sp = b.setpoint_rad[i]
+                    data.recorder.log_cycle(
+                        float(b.t_s[i] - t0),
+                        sp if np.all(np.isfinite(sp)) else q,
+                        q,
+                        float(b.pivot_error_mm[i]),
+                        float(b.clearance_mm[i])
+                        if np.isfinite(b.clearance_mm[i])
+                        else float("nan"),
+                    )
+
+    def _clearance(self, data: OpData, q_rows: FloatArray) -> float | None:
+        """The smallest exact tip/shaft clearance over these measured configurations, mm."""
+        if data.model is None:
+            data.model = safety_model(data.ctx.kin, data.ctx.scene)
+        model = data.model
+        best: float | None = None
+        for q in q_rows:
+            if not np.all(np.isfinite(q)):
+                continue
+            tip, wrist, d = model.arm.forward5([float(v) for v in q])
+            pivot = model.arm.pivot_error_mm(wrist, d)
+            c = min(model.clearance.exact(tip, pivot).values(), default=float("nan"))
+            if np.isfinite(c):
+                best = c if best is None else min(best, c)
+        return best
+
+    def _on_control_event(self, ev: ControlEvent) -> None:
+        if ev.kind is EventKind.SEGMENT_ENDED:
+            op_id = (ev.segment_id or "").rpartition(".")[0]
+            data = self._ops.get(op_id)
+            if data is not None:
+                if ev.summary is not None:
+                    data.summaries.append(ev.summary)
+                if ev.trip is not None and data.trip is None:
+                    data.trip, data.findings = ev.trip, ev.findings
+                    self._record_safety(ev.trip)
+                if ev.stop_tau_s is not None and ev.stop_q_rad is not None:
+                    data.pause_tau_s, data.pause_q_rad = ev.stop_tau_s, np.asarray(ev.stop_q_rad)
+            outcome = ev.outcome.value if ev.outcome is not None else "failed"
+            self._post(lc.SegmentEnded(op_id, outcome, ev.reason))  # type: ignore[arg-type]
+        elif ev.kind is EventKind.SAFETY_TRIP:
+            if ev.trip is not None:
+                self._record_safety(ev.trip)
+            if ev.while_idle:
+                self._post(lc.Tripped(ev.reason))
+        elif ev.kind is EventKind.SAFETY_WARNING:
+            for f in ev.findings:
+                self._publish("safety", _event_msg(f))
+        elif ev.kind is EventKind.CONTROL_LOST:
+            self._post(lc.ControlLost(ev.reason))
+        elif ev.kind in (
+            EventKind.LINK_LOST,
+            EventKind.ORPHAN_QUICK_STOP,
+            EventKind.MONITOR_CHANGED,
+        ):
+            self._journal(ev.kind.value, reason=ev.reason, t_s=ev.t_s)
+
+    def _record_safety(self, trip: dict[str, Any]) -> None:
+        msg = _event_msg(trip)
+        if not self._root_cause_held:  # the root cause stays until the fault is cleared
+            self._last_event = msg
+            self._root_cause_held = True
+        self._publish("safety", msg)
+        self._journal("safety_event", event=trip)
+
+    # ------------------------------------------------------------------ state
+    def snapshot(self) -> api.StateSnapshot:
+        """The ``state`` reply (from the latest control status; never blocks)."""
+        st = self._status if self._status is not None else self._status_now()
+        life = self.life
+        op = life.op
+        return api.StateSnapshot(
+            operating_state=life.operating_state.value,
+            reason=life.reason,
+            t_s=time.monotonic(),
+            measured_joints_rad=[float(v) if np.isfinite(v) else None for v in st.measured_q_rad],
+            setpoint_joints_rad=[float(v) for v in st.last_setpoint_rad]
+            if st.last_setpoint_rad is not None
+            else None,
+            operation_id=op.op_id if op is not None and op.accepted else None,
+            fault_latched=st.monitor_latched or life.arm is lc.Arm.FAULT,
+            last_safety_event=self._last_event,
+        )
 
 
-def _latch_reason(shell: SafetyShell) -> str | None:
-    """Why a resume is refused when the monitor is latched; None when it is not."""
-    if not shell.monitor.latched:
+def _result_text(res: ControlResult) -> str:
+    """A control result as one reason naming the next step."""
+    nxt = f"; {res.next_step}" if res.next_step and res.next_step not in res.reason else ""
+    return f"{res.reason}{nxt}"
+
+
+def _cause_reason(st: ControlStatus) -> str:
+    if not st.monitor_latched:
+        return ""
+    cause = st.monitor_cause or {}
+    return str(cause.get("reason", "latched"))
+
+
+def _recording_error(rec: OperationRecorder | None) -> str | None:
+    if rec is None:
         return None
-    cause = shell.monitor.cause
-    return f"safety latched: {cause.reason if cause else ''}; cancel, then reset"
+    errs = getattr(rec, "errors", None)
+    return "; ".join(errs[:3]) if errs else None
 
 
-CURRENT_STATE_WAIT_S = 1.0  # MoveIt's CurrentStateMonitor default wait for a recent state
+def _one_line(obj: BaseModel | None) -> str:
+    if obj is None:
+        return ""
+    d = obj.model_dump()
+    for key in ("reason", "message", "status"):
+        if d.get(key):
+            return str(d[key])
+    return type(obj).__name__
 
 
-def current_state(rig: ArmRig, wait_s: float = CURRENT_STATE_WAIT_S) -> MeasuredState:
-    """The arm's measured state, waiting up to ``wait_s`` s for a valid one.
+def _event_msg(e: dict[str, Any]) -> api.SafetyEventMsg:
+    def num(x: Any) -> float | None:
+        try:
+            v = float(x)
+        except (TypeError, ValueError):
+            return None
+        return v if np.isfinite(v) else None
 
-    As MoveIt's ``CurrentStateMonitor::waitForCurrentState``: a request that needs the
-    arm's state waits for a sample newer than the feedback watchdog allows, rather than
-    failing on one late frame. Returns the last read (not OK) when none came in time.
-    """
-    t_end = time.monotonic() + wait_s
-    m = rig.driver.read_state()
-    while not m.ok and time.monotonic() < t_end:
-        time.sleep(0.005)
-        m = rig.driver.read_state()
-    return m
-
-
-AT_REST_HOLD_S = 0.1
-"""The arm counts as at rest once its measured velocity has stayed under 1e-3 rad/s, every
-joint, for this long: one four-sample velocity estimate can read zero while a drive still
-settles after a quick stop (a reset 40 ms after one was accepted, and the next move's first
-setpoint then jumped 0.35 mm: a SOFT tip-speed trip)."""
-
-
-def _wait_at_rest(rig: ArmRig, timeout_s: float, hold_s: float = AT_REST_HOLD_S) -> None:
-    t_end = time.monotonic() + timeout_s
-    since: float | None = None
-    while time.monotonic() < t_end:
-        m = rig.driver.read_state()
-        now = time.monotonic()
-        if m.ok and m.qd_known and bool(np.all(np.abs(m.qd_rad_s) < 1e-3)):
-            since = now if since is None else since
-            if now - since >= hold_s:
-                return
-        else:
-            since = None
-        time.sleep(0.01)
-
-
-def _event_msg(e: SafetyEvent) -> api.SafetyEventMsg:
     return api.SafetyEventMsg(
-        check=e.check.value,
-        severity=e.severity.name,
-        value=e.value if np.isfinite(e.value) else None,
-        limit=e.limit if np.isfinite(e.limit) else None,
-        t_s=e.t_s if np.isfinite(e.t_s) else 0.0,
-        joint=e.joint_name,
-        surface=e.surface,
-        reason=e.reason,
+        check=str(e.get("check", "")),
+        severity=str(e.get("severity", "")),
+        value=num(e.get("value")),
+        limit=num(e.get("limit")),
+        t_s=num(e.get("t_s")) or 0.0,
+        joint=e.get("joint"),
+        surface=e.get("surface"),
+        reason=str(e.get("reason", "")),
     )
 
 
