@@ -133,6 +133,8 @@ class Op:
     end: tuple[FinalResult, str] | None = None
     """The outcome the final must carry, whatever the segment reports (estop: cancelled)."""
     preempt: PendingExecute | None = None
+    duration_s: float = 0.0
+    """The duration of the segment prepared last (for the journal), s."""
 
 
 @dataclass(frozen=True)
@@ -595,7 +597,7 @@ def _prepared(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, 
         if ev.error is not None:
             return new, (*eff, *rej, *_reply(op.rid, False, why, error=ev.error))
         return new, (*eff, *rej, *_reply(op.rid, False, why, kind="execute"))
-    new, eff = _set(life, op=replace(op, phase=OpPhase.STARTING))
+    new, eff = _set(life, op=replace(op, phase=OpPhase.STARTING, duration_s=ev.duration_s))
     return new, (*eff, Control("start", op.op_id, op.segment))
 
 
@@ -627,12 +629,18 @@ def _started(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, .
         effects += [
             *_reply(op.rid, True, f"resumed {op.op_id}"),
             PublishUpdate(op.op_id, "resumed"),
-            Journal("operation_resumed", _fields(operation_id=op.op_id, segment=op.segment)),
+            Journal(
+                "operation_resumed",
+                _fields(operation_id=op.op_id, segment=op.segment, duration_s=op.duration_s),
+            ),
         ]
     else:
         effects += [
             *_reply(op.rid, True, f"accepted: {ev.reason}", op_id=op.op_id, kind="execute"),
-            Journal("operation_start", _fields(operation_id=op.op_id, kind=op.kind.value)),
+            Journal(
+                "operation_start",
+                _fields(operation_id=op.op_id, kind=op.kind.value, duration_s=op.duration_s),
+            ),
             PublishUpdate(op.op_id, "accepted"),
         ]
     return new, (*eff, *effects)
@@ -814,7 +822,7 @@ def _resume_prepared(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[E
         new, eff = _set(life, op=paused)
         text = why if why.endswith("still paused") else f"resume: {why}; still paused"
         return new, (*eff, *_reply(op.rid, False, text, error=ev.error))
-    new, eff = _set(life, op=replace(op, phase=OpPhase.STARTING))
+    new, eff = _set(life, op=replace(op, phase=OpPhase.STARTING, duration_s=ev.duration_s))
     return new, (*eff, Control("start", op.op_id, op.segment))
 
 
