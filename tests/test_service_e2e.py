@@ -1,5 +1,6 @@
-"""End to end over zenoh on loopback (multicast scouting off): the service with the simulated
-arm on the virtual bus, driven by the Python client exactly as a remote client would."""
+"""End to end over zenoh on loopback (multicast scouting off): the service, its control
+process and the simulated arm in a process of its own (the embedded default), driven by the
+Python client exactly as a remote client would."""
 
 from __future__ import annotations
 
@@ -22,26 +23,12 @@ from hypothesis import strategies as st
 from planning.timing import preload
 from service import api
 from service.client import SaroaClient, ServiceError
+from service.control.interface import MonitorSpec
 from service.journal import read_journal
-from service.safety_shell import SafetyShell
 from service.server import SaroaService
 from service.settings import load_settings
 
 preload()
-
-# The service runs in this test process with the simulated drives (the embedded default), on
-# a shared 2-core machine: a host stall of 40 ms or more makes it stop the arm, correctly,
-# for timing (a late cycle, stale feedback, the drives' SYNC loss). A test that fails for
-# that reason, and only that, is run again, once; every other failure stands.
-HOST_STALL = [
-    r"control cycle [\d.]+ ms late > ",
-    r"feedback [\d.]+ ms old > ",
-    r"feedback age [\d.]+ s > ",  # the driver's watchdog
-    r"feedback stale \(",
-    r"0x8100",  # the drives' SYNC loss (EMCY)
-    r"0x8130",  # the drives' host-heartbeat loss
-]
-pytestmark = pytest.mark.flaky(reruns=1, only_rerun=HOST_STALL)
 
 HOME = (810.0, 0.0, -360.0)
 NEAR = [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
@@ -150,9 +137,15 @@ def wait_state(c: SaroaClient, state: str, timeout_s: float = 10.0) -> None:
 
 
 def at_rest(svc: SaroaService) -> bool:
-    assert svc.rig is not None
-    m = svc.rig.driver.read_state()
-    return bool(m.qd_known and np.all(np.abs(m.qd_rad_s) < 1e-3))
+    assert svc.control is not None
+    st = svc.control.status()
+    return bool(st.qd_known and np.all(np.abs(st.measured_qd_rad_s) < 1e-3))
+
+
+def sim(svc: SaroaService):  # type: ignore[no-untyped-def]
+    """The simulated arm's fault-injection handle (its own process)."""
+    assert svc.control is not None and svc.control.sim is not None
+    return svc.control.sim
 
 
 def test_service_comes_up_disabled_and_latched_and_is_alive(
@@ -286,7 +279,6 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     the arm holds on the path (pivot held), PAUSED; resume streams the rest of the same path
     from rest, and the operation ends succeeded at the plan's goal, in two segments."""
     svc, _ = service
-    assert svc.rig is not None and svc.rig.sim is not None
     assert not client.command("pause").ok and not client.command("resume").ok  # nothing runs
     accepted: list[api.ExecuteResponse] = []
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)), accepted)
@@ -329,7 +321,7 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     # at the plan's goal, by the simulated arm's own account
     assert accepted and accepted[0].plan is not None
     goal_q = accepted[0].plan.path[-1].joints_rad
-    np.testing.assert_allclose(svc.rig.sim.true_q_rad, goal_q, atol=0.01)
+    np.testing.assert_allclose(sim(svc).true_q_rad, goal_q, atol=0.01)
     records = read_journal(svc.settings.journal_path).records
     mine = [r for r in records if r.get("operation_id") == op_id]
     kinds = [r["type"] for r in mine]
@@ -377,12 +369,11 @@ def test_a_preempting_execute_ends_the_paused_operation_then_runs(client) -> Non
 
 def test_a_fault_while_paused_stops_the_operation_by_safety(own_service) -> None:  # type: ignore[no-untyped-def]
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
     _progressed(client, updates, 0.1)
     assert client.command("pause").ok
     wait_state(client, "PAUSED", 10.0)
-    svc.rig.sim.inject_emcy(2, 0x2310)
+    sim(svc).inject_emcy(2, 0x2310)
     assert done.wait(10)
     final = updates[-1]
     expect(final, "stopped_by_safety")
@@ -453,8 +444,7 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
     t = threading.Thread(target=run)
     t.start()
     wait_for(lambda: any(u.progress > 0.05 for u in updates))
-    assert svc.rig is not None and svc.rig.sim is not None
-    svc.rig.sim.inject_emcy(4, 0x2310)
+    sim(svc).inject_emcy(4, 0x2310)
     assert done.wait(30)
     final = updates[-1]
     assert final.result == "stopped_by_safety"
@@ -476,9 +466,8 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
 
 
 def _pivot_error_mm(svc: SaroaService) -> float:
-    assert svc.rig is not None and svc._shell is not None
-    q = np.asarray(svc.rig.driver.read_state().q_rad, dtype=np.float64)[None, :]
-    return float(svc._shell.kin.pivot_error_mm(q)[0])
+    assert svc.control is not None
+    return float(svc.control.status().pivot_error_mm)
 
 
 def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_service) -> None:  # type: ignore[no-untyped-def]
@@ -486,7 +475,6 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     rests with the forceps axis off the port. Once the joint is free, ``recover`` realigns
     it under the monitor and resets; the arm then plans and moves again."""
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     updates: list[api.OperationUpdate] = []
     done = threading.Event()
 
@@ -497,12 +485,12 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     t = threading.Thread(target=run)
     t.start()
     wait_for(lambda: any(u.progress > 0.1 for u in updates), 20.0)
-    svc.rig.sim.stick_joint(5)
+    sim(svc).stick_joint(5)
     assert done.wait(30)
     assert updates[-1].result == "stopped_by_safety", updates[-1]
     assert client.state().operating_state == "FAULT"
     wait_for(lambda: at_rest(svc))
-    svc.rig.sim.stick_joint(5, stuck=False)
+    sim(svc).stick_joint(5, stuck=False)
     off_mm = _pivot_error_mm(svc)
     assert off_mm > 0.5, off_mm  # the jammed wrist left the axis off the port
     print(f"[recover] pivot error at rest after the jam: {off_mm:.2f} mm")
@@ -516,7 +504,7 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     assert final.metrics["operating_state"] == "ENABLED", final.metrics
     snap = client.state()
     assert snap.operating_state == "ENABLED" and not snap.fault_latched, snap
-    assert svc._shell is not None and not svc._shell.realignment  # the normal monitor again
+    assert svc.control is not None and not svc.control.status().monitor_realignment
     assert "realigned" in snap.reason
     assert _pivot_error_mm(svc) < 0.2  # on the pivot again (encoder quantisation and lag)
     # the journal has the realignment and its outcome
@@ -538,46 +526,19 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
 
 
 def test_a_plan_never_starts_under_a_realignment_monitor(own_service) -> None:  # type: ignore[no-untyped-def]
-    """The realignment's monitor widens the pivot limit; a normal move is refused under it."""
-    svc, _client = own_service
-    stored, resp = svc.plan(goal(NEAR[0]))
-    assert stored is not None, resp.reason
-    normal = svc._shell
-    assert normal is not None and not normal.realignment
-    relaxed = SafetyShell(
-        normal.kin, normal.scene, normal.limits, t_s=time.monotonic(), realignment=True
+    """The realignment's monitor widens the pivot limit; the control process refuses a normal
+    move under it, and the execute is answered rejected with the reason."""
+    svc, client = own_service
+    assert svc.control is not None
+    res = svc.control.configure_monitor(
+        MonitorSpec("bladder", realignment_pivot_error_start_mm=0.5)
     )
-    svc._shell = relaxed
+    assert res.ok, res.reason
     try:
-        reply = svc._start_operation(stored)
+        resp = client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
+        assert not resp.accepted and "realign" in resp.reason, resp.reason
     finally:
-        svc._shell = normal
-    assert isinstance(reply, api.ErrorReply) and reply.error == "internal", reply
-    assert "cannot run under this monitor" in reply.message
-
-
-def test_current_state_waits_out_a_late_frame_and_returns_the_last_read_if_none_comes() -> None:
-    from types import SimpleNamespace
-
-    from drivers.base import FeedbackStatus
-    from service.server import current_state
-
-    reads: list[str] = []
-
-    def read_state(after: int) -> SimpleNamespace:
-        reads.append("r")
-        ok = len(reads) > after
-        return SimpleNamespace(ok=ok, status=FeedbackStatus.OK if ok else None, n=len(reads))
-
-    late = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(3)))
-    m = current_state(late, wait_s=1.0)  # type: ignore[arg-type]
-    assert m.ok and m.n == 4
-    reads.clear()
-    never = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(10**9)))
-    t0 = time.monotonic()
-    m = current_state(never, wait_s=0.1)  # type: ignore[arg-type]
-    assert not m.ok and m.n == len(reads) > 1
-    assert time.monotonic() - t0 >= 0.1
+        assert svc.control.configure_monitor(MonitorSpec("bladder")).ok
 
 
 def test_a_plan_from_the_measured_state_waits_then_reports_it_stale(own_service) -> None:  # type: ignore[no-untyped-def]
@@ -585,23 +546,22 @@ def test_a_plan_from_the_measured_state_waits_then_reports_it_stale(own_service)
     valid state comes: after the MoveIt-style wait the reply is ``state_stale``, naming the
     feedback's age; the service lives on and plans again once the drives speak."""
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     for node in range(1, 6):
-        svc.rig.sim.silence(node)
+        sim(svc).silence(node)
     try:
-        wait_for(lambda: svc.rig is not None and not svc.rig.driver.read_state().ok)
+        wait_for(lambda: not svc.control.status().feedback_ok)
         t0 = time.monotonic()
         with pytest.raises(ServiceError) as stale:
             client.plan(goal(NEAR[0]))
         waited_s = time.monotonic() - t0
     finally:
         for node in range(1, 6):
-            svc.rig.sim.silence(node, False)
+            sim(svc).silence(node, False)
     assert stale.value.error == "state_stale", stale.value
     assert "no valid measured state within 1.0 s" in stale.value.message
     assert "feedback age" in stale.value.message, stale.value.message
     assert waited_s >= 1.0, waited_s
-    wait_for(lambda: svc.rig is not None and svc.rig.driver.read_state().ok)
+    wait_for(lambda: svc.control.status().feedback_ok)
     reset_or_recover(client)
     assert client.plan(goal(NEAR[0])).status == "success"
 
