@@ -90,7 +90,11 @@ class OpPhase(enum.Enum):
 
 class OpKind(enum.Enum):
     MOVE = "move"
+    """A planned trajectory (execute, move_*, insert, home)."""
     REALIGN = "realign"
+    """``recover``: the short move back onto the pivot constraint, under its own monitor."""
+    SERVO = "servo"
+    """``servo_cr``: a stream of small tip increments executed at once, with a deadman."""
 
 
 Outcome = Literal["succeeded", "cancelled", "stopped_by_safety", "failed", "paused"]
@@ -220,6 +224,21 @@ class PauseRequest(Event):
 class ResumeRequest(Event):
     rid: int
     op_id: str | None = None
+
+
+@dataclass(frozen=True)
+class HoldRequest(Event):
+    """CRTK ``hold``: stop any motion along its path (controlled) and hold."""
+
+    rid: int
+
+
+@dataclass(frozen=True)
+class ServoRequest(Event):
+    """``servo_cr``: one tip increment; ``op_id`` names the servo operation it would open."""
+
+    rid: int
+    op_id: str
 
 
 @dataclass(frozen=True)
@@ -361,12 +380,21 @@ class Control(Effect):
 
 
 @dataclass(frozen=True)
+class ServoStep(Effect):
+    """Send the servo increment of request ``rid`` to the running servo ``op_id`` and
+    answer it (quick: inverse kinematics and a clearance check, then a datagram)."""
+
+    rid: int
+    op_id: str
+
+
+@dataclass(frozen=True)
 class Prepare(Effect):
     """A job for the preparing worker; its answer comes back as :class:`Prepared`.
     ``what``: execute (plan, time, preflight the request ``rid`` carried), recover (plan
     and preflight the realignment), resume (re-time the rest of the path)."""
 
-    what: Literal["execute", "recover", "resume"]
+    what: Literal["execute", "recover", "resume", "servo"]
     op_id: str
     rid: int
     segment: int = 1
@@ -826,6 +854,49 @@ def _resume_prepared(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[E
     return new, (*eff, Control("start", op.op_id, op.segment))
 
 
+# ---- servo and hold
+
+
+def _servo_open(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:
+    assert isinstance(ev, ServoRequest)
+    op = Op(ev.op_id, OpKind.SERVO, OpPhase.PREPARING, ev.rid, estops_at_request=life.estops)
+    new, eff = _set(life, op=op)
+    return new, (*eff, Prepare("servo", ev.op_id, ev.rid))
+
+
+def _servo_step(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:
+    assert isinstance(ev, ServoRequest) and life.op is not None
+    return life, (ServoStep(ev.rid, life.op.op_id),)
+
+
+def _hold(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:
+    """``hold``: a moving operation gets a controlled stop (it ends cancelled, "hold
+    requested"); a paused one holds already; nothing open: holding."""
+    assert isinstance(ev, HoldRequest)
+    op = life.op
+    if op is None:
+        return life, _reply(ev.rid, True, "holding position")
+    if op.phase is OpPhase.PAUSED:
+        return life, _reply(ev.rid, True, f"operation {op.op_id} is paused, holding on the path")
+    if op.phase is OpPhase.STOPPING:
+        return life, _reply(ev.rid, True, f"{op.op_id}: already stopping")
+    if op.phase in (OpPhase.PREPARING, OpPhase.STARTING, OpPhase.RESUMING):
+        new, eff = _set(life, op=replace(op, cancel_reason="hold requested"))
+        return new, (*eff, *_reply(ev.rid, True, f"{op.op_id}: holding; it will not move"))
+    w = Waiting(ev.rid, "cancel")
+    new_op = replace(op, phase=OpPhase.STOPPING, waiting=(*op.waiting, w), preempt=None)
+    new, eff = _set(life, op=new_op)
+    return new, (*eff, Control("cancel", op.op_id, op.segment, "hold requested"))
+
+
+def _is_realign(life: Life, ev: Event) -> bool:
+    return life.op is not None and life.op.kind is OpKind.REALIGN
+
+
+def _is_servo(life: Life, ev: Event) -> bool:
+    return life.op is not None and life.op.kind is OpKind.SERVO
+
+
 # ---- emergency stop, trips, storage, control
 
 
@@ -951,8 +1022,10 @@ def _refuse(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ..
         op = life.op
         if op.kind is OpKind.REALIGN:
             return life, _reply(rid, False, "a realignment cannot be paused: cancel or estop it")
+        if op.kind is OpKind.SERVO:
+            return life, _reply(rid, False, "a servo cannot be paused: stop sending, or hold")
         return life, _reply(rid, False, f"cannot pause {op.op_id}: it is {op.phase.value}")
-    if isinstance(ev, (ExecuteRequest, RecoverRequest)):
+    if isinstance(ev, (ExecuteRequest, RecoverRequest, ServoRequest)):
         if life.arm is Arm.DISABLED:
             return life, _reply(rid, False, "drives disabled: send enable", error="faulted")
         if life.arm is Arm.FAULT:
@@ -1003,261 +1076,92 @@ def _enabled_drives(life: Life, ev: Event) -> bool:
     return life.arm in HOLDING_ARM
 
 
+# fmt: off
 RULES: tuple[Rule, ...] = (
     # the emergency stop: every state, first
-    Rule(
-        1,
-        EstopRequest,
-        ANY_ARM,
-        ANY_OP,
-        _estop,
-        "quick stop; FAULT, latched; an open operation ends without another segment",
-    ),
+    Rule(1, EstopRequest, ANY_ARM, ANY_OP, _estop,
+         "quick stop; FAULT, latched; an open operation ends without another segment"),
     # arm commands
-    Rule(
-        10,
-        EnableRequest,
-        frozenset({Arm.DISABLED, Arm.ENABLED, Arm.FAULT}),
-        _phases(NO_OP),
-        _enable,
-        "enable the drives; ENABLED, or FAULT if the monitor is latched",
-    ),
-    Rule(
-        11,
-        DisableRequest,
-        frozenset({Arm.ENABLED, Arm.FAULT, Arm.DISABLED}),
-        _phases(NO_OP),
-        _disable,
-        "disable the drives; DISABLED",
-    ),
-    Rule(
-        12,
-        ResetRequest,
-        HOLDING_ARM,
-        _phases(NO_OP),
-        _journal_back,
-        "the journal failed: probe it, then reset",
-        _journal_down,
-        "journal unavailable",
-    ),
-    Rule(
-        13,
-        ResetRequest,
-        HOLDING_ARM,
-        _phases(NO_OP),
-        _reset,
-        "reset the latched monitor (at rest, clean inputs); ENABLED, or FAULT with the reason",
-    ),
-    Rule(
-        14,
-        ControlDone,
-        ANY_ARM,
-        ANY_OP,
-        _arm_done,
-        "enable/disable/reset answered: the arm's new state; the waiting request answered",
-        _is_arm_call,
-        "an arm command's answer",
-    ),
-    # execute and recover
-    Rule(
-        20,
-        ExecuteRequest,
-        frozenset({Arm.ENABLED}),
-        _phases(NO_OP),
-        _execute,
-        "prepare it (plan, time, preflight) off this thread",
-    ),
-    Rule(
-        21,
-        ExecuteRequest,
-        frozenset({Arm.ENABLED}),
-        _phases(OpPhase.RUNNING, OpPhase.PAUSING, OpPhase.STOPPING, OpPhase.PAUSED),
-        _preempt,
-        "controlled stop of the open operation (a paused one ends at once), then prepare",
-        lambda life, ev: _preempting(life, ev) and _is_move(life, ev),
-        "preempt, a move open",
-    ),
-    Rule(
-        22,
-        RecoverRequest,
-        HOLDING_ARM,
-        _phases(NO_OP),
-        _recover,
-        "prepare the realignment onto the pivot (its own monitor)",
-    ),
-    Rule(
-        23,
-        Prepared,
-        ANY_ARM,
-        _phases(OpPhase.PREPARING),
-        _prepared,
-        "start the segment if the state allows it (ENABLED, no estop since the request), "
-        "else reject",
-        _for_op,
-        "for the open operation",
-    ),
-    Rule(
-        24,
-        ControlDone,
-        ANY_ARM,
-        _phases(OpPhase.STARTING),
-        _started,
-        "accepted (or resumed): RUNNING; refused: rejected (a resume stays paused)",
-        lambda life, ev: _is_start(life, ev) and _for_op(life, ev),
-        "start answered",
-    ),
-    Rule(
-        25,
-        SegmentEnded,
-        ANY_ARM,
-        _phases(*MOVING),
-        _segment_ended,
-        "paused: PAUSED, holding; else the final (a safety stop: FAULT); a preempting "
-        "execute is prepared next",
-        _for_op,
-        "for the open operation",
-    ),
+    Rule(10, EnableRequest, frozenset({Arm.DISABLED, Arm.ENABLED, Arm.FAULT}), _phases(NO_OP),
+         _enable, "enable the drives; ENABLED, or FAULT if the monitor is latched"),
+    Rule(11, DisableRequest, frozenset({Arm.ENABLED, Arm.FAULT, Arm.DISABLED}),
+         _phases(NO_OP), _disable, "disable the drives; DISABLED"),
+    Rule(12, ResetRequest, HOLDING_ARM, _phases(NO_OP), _journal_back,
+         "the journal failed: probe it, then reset", _journal_down, "journal unavailable"),
+    Rule(13, ResetRequest, HOLDING_ARM, _phases(NO_OP), _reset,
+         "reset the latched monitor (at rest, clean inputs); ENABLED, or FAULT with the reason"),
+    Rule(14, ControlDone, ANY_ARM, ANY_OP, _arm_done,
+         "the arm's new state; the waiting request answered", _is_arm_call,
+         "enable/disable/reset answered"),
+    # planned motions, realignment, servo
+    Rule(20, ExecuteRequest, frozenset({Arm.ENABLED}), _phases(NO_OP), _execute,
+         "prepare it (plan, time, preflight) off this thread"),
+    Rule(21, ExecuteRequest, frozenset({Arm.ENABLED}),
+         _phases(OpPhase.RUNNING, OpPhase.PAUSING, OpPhase.STOPPING, OpPhase.PAUSED), _preempt,
+         "controlled stop of the open operation (a paused one ends at once), then prepare",
+         lambda life, ev: _preempting(life, ev) and not _is_realign(life, ev),
+         "preempt; not a realignment"),
+    Rule(22, RecoverRequest, HOLDING_ARM, _phases(NO_OP), _recover,
+         "prepare the realignment onto the pivot (its own monitor)"),
+    Rule(23, Prepared, ANY_ARM, _phases(OpPhase.PREPARING), _prepared,
+         "start the segment if the state allows it (ENABLED, no estop since the request), "
+         "else reject", _for_op, "for the open operation"),
+    Rule(24, ControlDone, ANY_ARM, _phases(OpPhase.STARTING), _started,
+         "accepted (or resumed): RUNNING; refused: rejected (a resume stays paused)",
+         lambda life, ev: _is_start(life, ev) and _for_op(life, ev), "start answered"),
+    Rule(25, SegmentEnded, ANY_ARM, _phases(*MOVING), _segment_ended,
+         "paused: PAUSED, holding; else the final (a safety stop: FAULT); a preempting "
+         "execute is prepared next", _for_op, "for the open operation"),
+    Rule(26, ServoRequest, frozenset({Arm.ENABLED}), _phases(NO_OP), _servo_open,
+         "open a servo operation: its first target, then start it"),
+    Rule(27, ServoRequest, frozenset({Arm.ENABLED}), _phases(OpPhase.RUNNING), _servo_step,
+         "the next target of the running servo, at once", _is_servo, "a servo runs"),
+    Rule(28, HoldRequest, ANY_ARM, ANY_OP, _hold,
+         "a controlled stop of any motion; holding (a paused operation holds already)"),
     # cancel, pause, resume
-    Rule(
-        30,
-        CancelRequest,
-        ANY_ARM,
-        ANY_OP,
-        _not_found,
-        "another operation's id: not_found, nothing changes",
-        _id_mismatch,
-        "wrong id",
-    ),
-    Rule(
-        31,
-        PauseRequest,
-        ANY_ARM,
-        ANY_OP,
-        _not_found,
-        "another operation's id: not_found, nothing changes",
-        _id_mismatch,
-        "wrong id",
-    ),
-    Rule(
-        32,
-        ResumeRequest,
-        ANY_ARM,
-        ANY_OP,
-        _not_found,
-        "another operation's id: not_found, nothing changes",
-        _id_mismatch,
-        "wrong id",
-    ),
-    Rule(
-        33,
-        CancelRequest,
-        ANY_ARM,
-        _phases(OpPhase.PREPARING),
-        _cancel_preparing,
-        "it will not start; its execute is answered rejected",
-    ),
-    Rule(
-        34,
-        CancelRequest,
-        ANY_ARM,
-        _phases(OpPhase.STARTING),
-        _cancel_starting,
-        "a controlled stop as soon as the control process has started it",
-    ),
-    Rule(
-        35,
-        CancelRequest,
-        ANY_ARM,
-        _phases(OpPhase.RUNNING, OpPhase.PAUSING, OpPhase.STOPPING),
-        _cancel_moving,
-        "controlled stop along the path; the final follows the segment's end",
-    ),
-    Rule(
-        36,
-        CancelRequest,
-        ANY_ARM,
-        _phases(OpPhase.PAUSED, OpPhase.RESUMING),
-        _cancel_paused,
-        "paused: the final now, cancelled (resuming: its remainder never starts)",
-    ),
-    Rule(
-        37,
-        PauseRequest,
-        frozenset({Arm.ENABLED}),
-        _phases(OpPhase.RUNNING),
-        _pause,
-        "the controlled stop along the path that keeps the operation open",
-        _is_move,
-        "a move (a realignment cannot be paused)",
-    ),
-    Rule(
-        38,
-        ControlDone,
-        ANY_ARM,
-        ANY_OP,
-        _pause_done,
-        "pause/cancel answered (too late to pause: it runs on)",
-        lambda life, ev: _is_stop_call(life, ev) and _for_op(life, ev),
-        "pause/cancel answered",
-    ),
-    Rule(
-        39,
-        ResumeRequest,
-        frozenset({Arm.ENABLED}),
-        _phases(OpPhase.PAUSED),
-        _resume,
-        "re-time the rest of the same path from the hold (off this thread)",
-    ),
-    Rule(
-        40,
-        Prepared,
-        ANY_ARM,
-        _phases(OpPhase.RESUMING),
-        _resume_prepared,
-        "start the remainder if the state allows it; at the goal: succeeded; else still paused",
-        _for_op,
-        "for the open operation",
-    ),
+    Rule(30, CancelRequest, ANY_ARM, ANY_OP, _not_found,
+         "another operation's id: not_found, nothing changes", _id_mismatch, "wrong id"),
+    Rule(31, PauseRequest, ANY_ARM, ANY_OP, _not_found,
+         "another operation's id: not_found, nothing changes", _id_mismatch, "wrong id"),
+    Rule(32, ResumeRequest, ANY_ARM, ANY_OP, _not_found,
+         "another operation's id: not_found, nothing changes", _id_mismatch, "wrong id"),
+    Rule(33, CancelRequest, ANY_ARM, _phases(OpPhase.PREPARING), _cancel_preparing,
+         "it will not start; its execute is answered rejected"),
+    Rule(34, CancelRequest, ANY_ARM, _phases(OpPhase.STARTING), _cancel_starting,
+         "a controlled stop as soon as the control process has started it"),
+    Rule(35, CancelRequest, ANY_ARM,
+         _phases(OpPhase.RUNNING, OpPhase.PAUSING, OpPhase.STOPPING), _cancel_moving,
+         "controlled stop along the path; the final follows the segment's end"),
+    Rule(36, CancelRequest, ANY_ARM, _phases(OpPhase.PAUSED, OpPhase.RESUMING), _cancel_paused,
+         "paused: the final now, cancelled (resuming: its remainder never starts)"),
+    Rule(37, PauseRequest, frozenset({Arm.ENABLED}), _phases(OpPhase.RUNNING), _pause,
+         "the controlled stop along the path that keeps the operation open", _is_move,
+         "a planned move (not a realignment or a servo)"),
+    Rule(38, ControlDone, ANY_ARM, ANY_OP, _pause_done,
+         "pause/cancel answered (too late to pause: it runs on)",
+         lambda life, ev: _is_stop_call(life, ev) and _for_op(life, ev), "pause/cancel answered"),
+    Rule(39, ResumeRequest, frozenset({Arm.ENABLED}), _phases(OpPhase.PAUSED), _resume,
+         "re-time the rest of the same path from the hold (off this thread)"),
+    Rule(40, Prepared, ANY_ARM, _phases(OpPhase.RESUMING), _resume_prepared,
+         "start the remainder if the state allows it; at the goal: succeeded; else still "
+         "paused", _for_op, "for the open operation"),
     # trips, storage, the control process
-    Rule(
-        50,
-        Tripped,
-        ANY_ARM,
-        _phases(NO_OP, OpPhase.PAUSED, OpPhase.RESUMING, OpPhase.PREPARING),
-        _tripped,
-        "holding: FAULT; paused: the final, stopped by safety",
-        _enabled_drives,
-        "drives enabled",
-    ),
-    Rule(
-        51,
-        JournalFailed,
-        ANY_ARM,
-        ANY_OP,
-        _journal_failed,
-        "FAULT: no new operation; a moving one gets a controlled stop",
-    ),
-    Rule(
-        52,
-        ControlLost,
-        ANY_ARM,
-        ANY_OP,
-        _control_lost,
-        "FAULT; the open operation ends failed (the drives' own reactions hold the arm)",
-    ),
+    Rule(50, Tripped, ANY_ARM,
+         _phases(NO_OP, OpPhase.PAUSED, OpPhase.RESUMING, OpPhase.PREPARING), _tripped,
+         "holding: FAULT; paused: the final, stopped by safety", _enabled_drives,
+         "drives enabled"),
+    Rule(51, JournalFailed, ANY_ARM, ANY_OP, _journal_failed,
+         "FAULT: no new operation; a moving one gets a controlled stop"),
+    Rule(52, ControlLost, ANY_ARM, ANY_OP, _control_lost,
+         "FAULT; the open operation ends failed (the drives' own reactions hold the arm)"),
     # stale answers (an operation that has ended, a trip during a segment) change nothing
     Rule(60, Prepared, ANY_ARM, ANY_OP, _ignore, "a stale preparation: dropped"),
     Rule(61, ControlDone, ANY_ARM, ANY_OP, _ignore, "a stale answer: dropped"),
     Rule(62, SegmentEnded, ANY_ARM, ANY_OP, _ignore, "a stale segment end: dropped"),
-    Rule(
-        63,
-        Tripped,
-        ANY_ARM,
-        ANY_OP,
-        _ignore,
-        "a trip while a segment streams: its segment's end reports it",
-    ),
+    Rule(63, Tripped, ANY_ARM, ANY_OP, _ignore,
+         "a trip while a segment streams: its segment's end reports it"),
 )
+# fmt: on
 """The lifecycle's transition table; the first matching row wins, then :func:`_refuse`."""
 
 

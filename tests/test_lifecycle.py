@@ -28,6 +28,7 @@ from service.lifecycle import (
     EstopRequest,
     Event,
     ExecuteRequest,
+    HoldRequest,
     JournalFailed,
     Life,
     OperatingState,
@@ -43,6 +44,8 @@ from service.lifecycle import (
     ResetRequest,
     ResumeRequest,
     SegmentEnded,
+    ServoRequest,
+    ServoStep,
     Tripped,
 )
 
@@ -300,6 +303,48 @@ def test_a_plan_never_starts_under_a_failed_realignment() -> None:
     assert one_reply(r.step(ExecuteRequest(r.rid(), "op2"))).error == "faulted"
 
 
+def test_a_servo_opens_an_operation_then_each_increment_is_a_step_until_the_deadman() -> None:
+    r = enabled()
+    rid = r.rid()
+    eff = r.step(ServoRequest(rid, "sv1"))
+    assert [e.what for e in eff if isinstance(e, Prepare)] == ["servo"]
+    r.step(Prepared("sv1", True, "first target"))
+    eff = r.step(ControlDone("start", True, "servo started", op_id="sv1"))
+    assert one_reply(eff).rid == rid and one_reply(eff).ok
+    eff = r.step(ServoRequest(r.rid(), "sv2"))  # the next increment: the running servo's
+    assert [type(e) for e in eff] == [ServoStep] and eff[0].op_id == "sv1"  # type: ignore[attr-defined]
+    assert "cannot be paused" in one_reply(r.step(PauseRequest(r.rid()))).reason
+    r.step(SegmentEnded("sv1", "succeeded", "servo: no command for 0.1 s: controlled stop"))
+    assert [f.result for f in finals(r)] == ["succeeded"]
+    assert r.state is OperatingState.ENABLED
+
+
+def test_a_servo_increment_during_a_planned_move_is_busy_and_after_an_estop_faulted() -> None:
+    r = enabled()
+    running(r)
+    assert one_reply(r.step(ServoRequest(r.rid(), "sv1"))).error == "busy"
+    r.step(EstopRequest(r.rid()))
+    r.step(SegmentEnded("op1", "cancelled", "quick stop"))
+    eff = r.step(ServoRequest(r.rid(), "sv1"))
+    assert one_reply(eff).error == "faulted" and not [e for e in eff if isinstance(e, ServoStep)]
+
+
+def test_hold_stops_a_move_keeps_a_pause_and_answers_when_idle() -> None:
+    r = enabled()
+    assert one_reply(r.step(HoldRequest(r.rid()))).ok
+    running(r)
+    eff = r.step(HoldRequest(r.rid()))
+    assert calls(eff) == ["cancel"]
+    r.step(ControlDone("cancel", True, "controlled stop requested", op_id="op1"))
+    r.step(SegmentEnded("op1", "cancelled", "hold requested"))
+    assert [f.reason for f in finals(r)] == ["hold requested"]
+    running(r, "op2")
+    r.step(PauseRequest(r.rid()))
+    r.step(SegmentEnded("op2", "paused", "paused"))
+    eff = r.step(HoldRequest(r.rid()))
+    assert one_reply(eff).ok and not calls(eff) and r.state is OperatingState.PAUSED
+
+
 # --------------------------------------------------------------------------- issue 9 findings
 
 
@@ -475,6 +520,12 @@ class World:
                 self.pending.append(self._answer(e))
             elif isinstance(e, Prepare):
                 self.pending.append(Prepared(e.op_id, True, "prepared"))
+            elif isinstance(e, ServoStep):  # the edge sends it and answers the request
+                op = self.run.life.op
+                assert op is not None and op.kind is lc.OpKind.SERVO and op.op_id == e.op_id
+                assert op.phase is OpPhase.RUNNING and before.arm is Arm.ENABLED
+                assert not self.estopped_since_clear or e.op_id in self.recovers_after_estop
+                self.open_rids.discard(e.rid)
         if isinstance(ev, EstopRequest):
             assert isinstance(eff[0], QuickStop)
             self.recovers_after_estop.clear()
@@ -534,6 +585,8 @@ REQUESTS = st.sampled_from(
         "trip",
         "journal",
         "fail_next",
+        "servo",
+        "hold",
     ]
 )
 
@@ -566,6 +619,10 @@ def _request(w: World, name: str) -> Event | None:
         return EstopRequest(None, note="body ignored")
     if name == "trip":
         return Tripped("EMCY")
+    if name == "servo":
+        return ServoRequest(r.rid(), f"sv{next(w.op_ids)}")
+    if name == "hold":
+        return HoldRequest(r.rid())
     if name == "journal":
         return JournalFailed("ENOSPC")
     if op is not None and name in ("end_ok", "end_safety", "end_paused"):
