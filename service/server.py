@@ -52,17 +52,18 @@ import zenoh
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
+from planning.insertion import plan_insertion
 from planning.planner import PlanStatus
 from planning.realign import DONE_MM as REALIGN_DONE_MM
 from planning.realign import RealignStatus, plan_realignment
 from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
-from planning.timing import Trajectory
+from planning.timing import Trajectory, time_parameterize
 from safety.checks import preflight, safety_model
 from safety.config import production_limits
 from safety.realign import preflight_realignment
-from service import api
+from service import api, crtk
 from service import lifecycle as lc
 from service.control.interface import (
     ArmControl,
@@ -73,6 +74,7 @@ from service.control.interface import (
     EventKind,
     MonitorSpec,
     SegmentSpec,
+    ServoSpec,
     TelemetryBatch,
 )
 from service.journal import Journal
@@ -114,6 +116,9 @@ PLANS_KEPT = 32
 QUERYABLES = (
     "plan",
     "execute",
+    *crtk.MOTIONS,
+    "servo_cr",
+    "hold",
     "recover",
     "cancel",
     "pause",
@@ -198,6 +203,9 @@ class OpData:
     """The safety model (FK, exact clearance) for the extremes, made on first use."""
     next_segment: tuple[Trajectory, SegmentSpec] | None = None
     """A resume's remainder, prepared: it becomes the segment once the control starts it."""
+    servo_spec: ServoSpec | None = None
+    servo_tip_mm: FloatArray | None = None
+    """The servo's latest target tip, mm (increments add to it, not to the measured tip)."""
 
 
 @dataclass
@@ -523,6 +531,8 @@ class SaroaService:
         models: dict[str, type[BaseModel]] = {
             "plan": api.PlanRequest,
             "execute": api.ExecuteRequest,
+            "servo_cr": crtk.ServoCrRequest,
+            **crtk.MOTIONS,
         }
         model = models.get(kind, api.CommandRequest)
         try:
@@ -537,7 +547,8 @@ class SaroaService:
         if len(self._pending) >= MAX_OPEN_REQUESTS:
             self._reply_err(query, "busy", f"{MAX_OPEN_REQUESTS} requests waiting; retry later")
             return
-        self._journal("request", kind=kind, request=body.model_dump())
+        if kind != "servo_cr":  # 50 Hz increments: the servo operation is journaled instead
+            self._journal("request", kind=kind, request=body.model_dump())
         if kind == "plan" or (
             kind == "execute"
             and isinstance(body, api.ExecuteRequest)
@@ -557,6 +568,14 @@ class SaroaService:
         if kind == "execute":
             assert isinstance(body, api.ExecuteRequest)
             event = lc.ExecuteRequest(rid, uuid.uuid4().hex[:12], preempt=body.preempt)
+        elif kind in crtk.MOTIONS:
+            event = lc.ExecuteRequest(
+                rid, uuid.uuid4().hex[:12], preempt=bool(getattr(body, "preempt", False))
+            )
+        elif kind == "servo_cr":
+            event = lc.ServoRequest(rid, f"servo-{uuid.uuid4().hex[:8]}")
+        elif kind == "hold":
+            event = lc.HoldRequest(rid)
         elif kind == "recover":
             event = lc.RecoverRequest(rid, f"realign-{uuid.uuid4().hex[:8]}")
         elif kind == "cancel":
@@ -653,6 +672,8 @@ class SaroaService:
             self._control_q.put(effect)
         elif isinstance(effect, lc.Prepare):
             self._prepare_q.put(effect)
+        elif isinstance(effect, lc.ServoStep):
+            self._servo_step(effect)
 
     def _reply_effect(self, r: lc.Reply) -> None:
         if r.error is not None:
@@ -803,14 +824,20 @@ class SaroaService:
             return self._prepare_execute(job)
         if job.what == "recover":
             return self._prepare_recover(job)
+        if job.what == "servo":
+            return self._prepare_servo(job)
         return self._prepare_resume(job)
 
     def _prepare_execute(self, job: lc.Prepare) -> lc.Prepared:
         p = self._pending.get(job.rid)
         body = p.body if p is not None else None
-        if not isinstance(body, api.ExecuteRequest):
+        if body is None:
             return lc.Prepared(job.op_id, False, "the request is gone", error="internal")
         self._wait_at_rest(AT_REST_WAIT_S)  # after a preemption: plan from where it stopped
+        if isinstance(body, crtk.InsertRequest):
+            return self._prepare_insert(job, body)
+        if not isinstance(body, api.ExecuteRequest):
+            body = self._crtk_execute(body)
         if body.plan is not None:
             stored, response = self.plan(body.plan)
             self._responses[f"rid:{job.rid}"] = response
@@ -841,6 +868,145 @@ class SaroaService:
             self._ops[job.op_id] = data
         return lc.Prepared(
             job.op_id, True, f"{traj.duration_s:.2f} s trajectory", duration_s=traj.duration_s
+        )
+
+    def _docked_scene(self, scene: str | None) -> str:
+        """The scene a CRTK motion plans in: the one the monitor follows unless named."""
+        if scene is not None:
+            return scene
+        st = self._status if self._status is not None else self._status_now()
+        return self._monitor_scene_name(st)
+
+    def _crtk_execute(self, body: BaseModel) -> api.ExecuteRequest:
+        """A planned CRTK motion as the execute request it amounts to (a goal resolved
+        against the measured state); raises :class:`BadInput` naming what is wrong."""
+        scene = self._docked_scene(getattr(body, "scene", None))
+        ctx = self._context(scene)
+        st = self._measured("start")
+        try:
+            kind, goal = crtk.goal_for(body, st.measured_q_rad, ctx.kin, ctx.scene.export())
+        except crtk.MotionError as exc:
+            raise BadInput(str(exc)) from None
+        target: api.Target
+        if kind == "joints":
+            target = api.JointTarget(joints_rad=tuple(float(v) for v in goal))
+        else:
+            target = api.TipTarget(tip_mm=tuple(float(v) for v in goal))
+        plan = api.PlanRequest(
+            scene=scene,
+            goal=target,
+            velocity_scaling=float(getattr(body, "velocity_scaling", 1.0)),
+            acceleration_scaling=float(getattr(body, "acceleration_scaling", 1.0)),
+        )
+        return api.ExecuteRequest(plan=plan, preempt=bool(getattr(body, "preempt", False)))
+
+    def _prepare_insert(self, job: lc.Prepare, body: crtk.InsertRequest) -> lc.Prepared:
+        """``insert``: the straight tip path along the shaft, timed and preflighted."""
+        scene = self._docked_scene(body.scene)
+        ctx = self._context(scene)
+        st = self._measured("insert")
+        q0 = np.asarray(st.measured_q_rad, dtype=np.float64)
+        ins = plan_insertion(q0, float(body.depth_mm), ctx.kin, ctx.scene)
+        if not ins.ok:
+            return lc.Prepared(job.op_id, False, f"insert: {ins.reason}")
+        traj = time_parameterize(
+            ins.q_rad,
+            ctx.robot,
+            ins.tip_mm,
+            control_period_s=self.settings.control_period_s,
+            velocity_scaling=float(body.velocity_scaling),
+            acceleration_scaling=float(body.acceleration_scaling),
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        if not traj.ok:
+            return lc.Prepared(job.op_id, False, f"insert: timing: {traj.reason}")
+        why = self._monitor_for(ctx, scene)
+        if why is not None:
+            return lc.Prepared(job.op_id, False, why, error="faulted")
+        pre = preflight(traj, ctx.kin, ctx.scene, self._limits(), q0, time.monotonic())
+        if not pre.ok:
+            return lc.Prepared(job.op_id, False, f"insert: preflight: {pre.reason}")
+        data = OpData(job.op_id, lc.OpKind.MOVE, ctx, trajectory=traj)
+        data.spec = self._segment_spec(job.op_id, 1, traj)
+        data.recorder = self._recorder(job.op_id, ctx, None, traj)
+        with self._lock:
+            self._ops[job.op_id] = data
+        return lc.Prepared(
+            job.op_id, True, f"{ins.reason}: {traj.duration_s:.2f} s", duration_s=traj.duration_s
+        )
+
+    def _prepare_servo(self, job: lc.Prepare) -> lc.Prepared:
+        """The first servo increment: its target, and the servo's start."""
+        p = self._pending.get(job.rid)
+        body = p.body if p is not None else None
+        if not isinstance(body, crtk.ServoCrRequest):
+            return lc.Prepared(job.op_id, False, "the request is gone", error="internal")
+        scene = self._docked_scene(None)
+        ctx = self._context(scene)
+        st = self._measured("servo_cr")
+        q0 = np.asarray(st.measured_q_rad, dtype=np.float64)
+        off_mm = float(ctx.kin.pivot_error_mm(q0[None, :])[0])
+        if off_mm > REALIGN_DONE_MM:
+            raise OffPivot(
+                f"servo_cr: the measured arm is {off_mm:.3f} mm off the trocar pivot "
+                f"(> {REALIGN_DONE_MM} mm): send recover first"
+            )
+        why = self._monitor_for(ctx, scene)
+        if why is not None:
+            return lc.Prepared(job.op_id, False, why, error="faulted")
+        tip0 = ctx.kin.tip_mm(q0[None, :3])[0]
+        try:
+            tip, q = crtk.servo_target(tip0, body.delta_mm, ctx.kin, ctx.scene)
+        except crtk.MotionError as exc:
+            return lc.Prepared(job.op_id, False, str(exc), error="invalid_request")
+        scale = float(body.speed_scaling)
+        data = OpData(job.op_id, lc.OpKind.SERVO, ctx)
+        data.servo_spec = ServoSpec(
+            segment_id=f"{job.op_id}.1",
+            q_target_rad=q,
+            qd_max_rad_s=np.asarray(ctx.robot.qd_max_rad_s, dtype=np.float64) * scale,
+            qdd_max_rad_s2=np.asarray(ctx.robot.qdd_max_rad_s2, dtype=np.float64),
+            deadman_s=crtk.SERVO_DEADMAN_S,
+        )
+        data.servo_tip_mm = tip
+        if self.settings.record:
+            data.recorder = self._recorder(job.op_id, ctx, None, None)
+        with self._lock:
+            self._ops[job.op_id] = data
+        return lc.Prepared(job.op_id, True, "servo started")
+
+    def _servo_step(self, e: lc.ServoStep) -> None:
+        """One more servo increment (on the lifecycle thread: IK, a check, a datagram)."""
+        p = self._pending.get(e.rid)
+        body = p.body if p is not None else None
+        data = self._ops.get(e.op_id)
+        if (
+            not isinstance(body, crtk.ServoCrRequest)
+            or data is None
+            or data.servo_tip_mm is None
+            or self.control is None
+        ):
+            self._answer(e.rid, error=("not_found", f"no servo {e.op_id} running"))
+            return
+        try:
+            tip, q = crtk.servo_target(
+                data.servo_tip_mm, body.delta_mm, data.ctx.kin, data.ctx.scene
+            )
+        except crtk.MotionError as exc:
+            self._answer(e.rid, error=("invalid_request", str(exc)))
+            return
+        res = self.control.servo_target(f"{e.op_id}.1", q)
+        if not res.ok:
+            self._answer(e.rid, error=("busy", _result_text(res)))
+            return
+        data.servo_tip_mm = tip
+        self._answer(
+            e.rid,
+            api.CommandResponse(
+                ok=True,
+                reason=f"servo target ({tip[0]:.1f}, {tip[1]:.1f}, {tip[2]:.1f}) mm",
+                operating_state=self.life.operating_state.value,
+            ),
         )
 
     def _limits(self) -> Any:
@@ -981,7 +1147,11 @@ class SaroaService:
         return lc.Prepared(job.op_id, True, plan.reason, duration_s=traj.duration_s)
 
     def _recorder(
-        self, op_id: str, ctx: PlanningContext, stored: StoredPlan | None, traj: Trajectory
+        self,
+        op_id: str,
+        ctx: PlanningContext,
+        stored: StoredPlan | None,
+        traj: Trajectory | None,
     ) -> OperationRecorder | None:
         if not self.settings.record:
             return None
@@ -998,7 +1168,8 @@ class SaroaService:
                     space="joint" if stored.request.planner == "joint" else "position",
                 )
                 rec.log_plan(stored.result)
-            rec.log_trajectory(traj.t_s, traj.q_rad, traj.qd_rad_s, traj.qdd_rad_s2)
+            if traj is not None:
+                rec.log_trajectory(traj.t_s, traj.q_rad, traj.qd_rad_s, traj.qdd_rad_s2)
         except Exception as exc:  # recording is best effort; the final names a failure
             self.errors.append(f"recording setup: {exc!r}")
         return rec
@@ -1228,6 +1399,10 @@ class SaroaService:
     def _start(self, data: OpData) -> lc.ControlDone:
         """Start the operation's prepared segment (a resume's remainder: the next one)."""
         assert self.control is not None
+        if data.servo_spec is not None:
+            res = self.control.start_servo(data.servo_spec)
+            why = "servo started" if res.ok else _result_text(res)
+            return lc.ControlDone("start", res.ok, why, op_id=data.op_id)
         nxt = data.next_segment
         spec = nxt[1] if nxt is not None else data.spec
         traj = nxt[0] if nxt is not None else data.trajectory
