@@ -52,6 +52,7 @@ import zenoh
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
+from planning.compose import ABSORB_PIVOT_MM, join
 from planning.insertion import plan_insertion
 from planning.planner import PlanStatus
 from planning.realign import DONE_MM as REALIGN_DONE_MM
@@ -1213,19 +1214,38 @@ class SaroaService:
                 LOG.exception("plan")
                 self._answer(rid, error=("internal", repr(exc)))
 
+    def _measured_start(self, ctx: PlanningContext) -> tuple[FloatArray, Trajectory | None]:
+        """Where a plan from the measured state starts: q1..q3 on the pivot constraint, and
+        the convergence onto it that comes first when the arm rests slightly off it (a quick
+        stop leaves it so; up to :data:`ABSORB_PIVOT_MM`), else None."""
+        st = self._measured("start")
+        q = np.asarray(st.measured_q_rad, dtype=np.float64)
+        off_mm = float(ctx.kin.pivot_error_mm(q[None, :])[0])
+        if off_mm <= REALIGN_DONE_MM:
+            return q[:3], None
+        if off_mm > ABSORB_PIVOT_MM:
+            raise OffPivot(
+                f"start: the measured arm is {off_mm:.3f} mm off the trocar pivot "
+                f"(> {ABSORB_PIVOT_MM} mm, more than the start of a move absorbs): send recover"
+            )
+        rp = plan_realignment(
+            q,
+            ctx.kin,
+            ctx.robot,
+            control_period_s=self.settings.control_period_s,
+            tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
+        )
+        if not rp.ok or rp.trajectory is None:
+            raise OffPivot(
+                f"start: {off_mm:.3f} mm off the pivot, no convergence: {rp.reason}; send recover"
+            )
+        return np.asarray(rp.trajectory.q_rad[-1][:3]), rp.trajectory
+
     def _resolve_q3(
         self, ctx: PlanningContext, target: api.Target | None, label: str
     ) -> FloatArray:
         if target is None:
-            st = self._measured(label)
-            q = np.asarray(st.measured_q_rad, dtype=np.float64)
-            off_mm = float(ctx.kin.pivot_error_mm(q[None, :])[0])
-            if off_mm > REALIGN_DONE_MM:
-                raise OffPivot(
-                    f"{label}: the measured arm is {off_mm:.3f} mm off the trocar pivot "
-                    f"(> {REALIGN_DONE_MM} mm; a quick stop leaves it so): send recover first"
-                )
-            return q[:3]
+            return self._measured_start(ctx)[0]
         if isinstance(target, api.TipTarget):
             try:
                 return np.asarray(ctx.kin.ik_one(np.asarray(target.tip_mm))[:3])
@@ -1243,7 +1263,11 @@ class SaroaService:
     def plan(self, req: api.PlanRequest) -> tuple[StoredPlan | None, api.PlanResponse]:
         """Plan and time a request in the planning process; store it for ``execute``."""
         ctx = self._context(req.scene)
-        q_start = self._resolve_q3(ctx, req.start, "start")
+        converge: Trajectory | None = None
+        if req.start is None:
+            q_start, converge = self._measured_start(ctx)
+        else:
+            q_start = self._resolve_q3(ctx, req.start, "start")
         q_goal = self._resolve_q3(ctx, req.goal, "goal")
         path = self.settings.scene_files.get(req.scene)
         job = PlanJob(
@@ -1268,6 +1292,12 @@ class SaroaService:
         if traj is None or not traj.ok:
             why = traj.reason if traj is not None else "no trajectory"
             return None, api.PlanResponse(status="timing_failed", reason=why, **base)
+        reason = res.reason
+        if converge is not None:  # the convergence onto the pivot first, then the move
+            traj = join(converge, traj)
+            reason = (
+                f"{reason}; starts with a {converge.duration_s:.2f} s convergence onto the pivot"
+            )
         plan_id = uuid.uuid4().hex[:12]
         step = max(len(res.q_rad) // 50, 1)
         samples = [
@@ -1279,7 +1309,7 @@ class SaroaService:
         ]
         response = api.PlanResponse(
             status=PlanStatus.SUCCESS.value,
-            reason=res.reason,
+            reason=reason,
             plan_id=plan_id,
             duration_s=traj.duration_s,
             n_setpoints=len(traj.t_s),
@@ -1339,6 +1369,16 @@ class SaroaService:
         if job.call == "reset":
             if not self._journal("reset_requested"):
                 return lc.ControlDone("reset", False, "journal unavailable: free its storage")
+            st = self._wait_at_rest(AT_REST_WAIT_S)
+            if st.alive and st.feedback_ok and st.pivot_error_mm > ABSORB_PIVOT_MM:
+                # a reset would report ENABLED and every move from here would be refused
+                return lc.ControlDone(
+                    "reset",
+                    False,
+                    f"the forceps axis is {st.pivot_error_mm:.2f} mm off the trocar pivot "
+                    f"(> {ABSORB_PIVOT_MM} mm, more than the start of a move absorbs): "
+                    "send recover",
+                )
             res = c.reset()
             st = self._status_now()
             return lc.ControlDone(
