@@ -70,25 +70,19 @@ def own_service(tmp_path: Path) -> Iterator[tuple[SaroaService, SaroaClient]]:
 
 
 def reset_or_recover(c: SaroaClient) -> None:
-    """After a quick stop each joint brakes on its own ramp (0x6085), so the wrist may leave
-    the pivot constraint: reset is then refused, naming the pivot error, and ``recover``
-    realigns the arm and resets. Either way the arm ends ENABLED."""
+    """After a stop: ``reset``; a small pivot error left by a quick stop (each joint brakes
+    on its own ramp, 0x6085) is absorbed by the start of the next move, so only a larger one
+    makes reset refuse, naming ``recover``, which realigns the arm and resets. Either way the
+    arm ends ENABLED (issue 12 section 3: one path from fault to recovery)."""
     r = c.command("reset")
     if not r.ok:
-        assert "pivot error" in r.reason, r.reason
+        assert "send recover" in r.reason, r.reason
         assert c.state().operating_state == "FAULT"
         resp, final = c.recover_and_wait()
         assert resp.accepted, resp.reason
         expect(final, "succeeded")
-    else:
-        # the reset passes under its 2 mm pivot limit, but a plan from the measured state
-        # needs the axis on the pivot (0.05 mm): realign if the stop left it off
-        resp, final = c.recover_and_wait()
-        if resp.accepted:
-            expect(final, "succeeded")
-        else:
-            assert "aligned" in resp.reason, resp.reason
-    assert c.state().operating_state == "ENABLED"
+    snap = c.state()
+    assert snap.operating_state == "ENABLED", f"{snap.operating_state}: {snap.reason}"
 
 
 @pytest.fixture()
@@ -400,31 +394,29 @@ def test_a_reset_right_after_a_quick_stop_waits_for_rest_and_the_next_move_runs(
     own_service,
 ) -> None:  # type: ignore[no-untyped-def]
     """A reset sent the moment a quick stop mid-motion has ended the operation, then the next
-    move. The quick stop left the wrist off the pivot constraint; under the reset's 2 mm
-    limit the reset passes, and a plan from there would put its first setpoint back on the
-    constraint in one cycle (seen: a 0.35-0.7 mm jump, a SOFT tip-speed trip of 87-178
-    mm/s). So the plan is refused, naming the pivot error and recover; after recover the
-    move runs."""
-    _svc, client = own_service
+    move. The quick stop left the wrist a little off the pivot constraint: the state said
+    "send reset"; the reset waits for rest and passes; the next move starts with a smooth
+    convergence onto the constraint instead of being refused ("send recover first" before)."""
+    svc, client = own_service
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
     _progressed(client, updates, 0.2)
     assert client.command("estop").ok
+    snap = client.state()
+    assert snap.operating_state == "FAULT" and "send reset" in snap.reason, snap.reason
     wait_for(lambda: any(u.phase == "final" for u in updates), 5.0)
-    reset_or_recover(client)  # the moment the operation has ended
-    req = api.ExecuteRequest(plan=goal(NEAR[1]))
-    try:
-        resp, final = client.execute_and_wait(req)
-    except ServiceError as exc:
-        # a reset passes with the pivot error under its hard limit; a plan from a wrist off
-        # the constraint would jump it onto it in one cycle, so it is refused: recover
-        assert exc.error == "faulted" and "off the trocar pivot" in exc.message, exc
-        assert "send recover" in exc.message
-        rresp, rfinal = client.recover_and_wait()
-        assert rresp.accepted, rresp.reason
-        expect(rfinal, "succeeded")
-        resp, final = client.execute_and_wait(req)
+    off = _pivot_error_mm(svc)
+    r = client.command("reset")  # the moment the operation has ended
+    if not r.ok:  # only above the 1 mm a move absorbs
+        assert off > 0.9 and "send recover" in r.reason, (off, r.reason)
+        pytest.skip(f"the quick stop left {off:.2f} mm: recover is tested elsewhere")
+    assert client.state().operating_state == "ENABLED"
+    resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[1])))
     assert resp.accepted, resp.reason
     expect(final, "succeeded")
+    assert final is not None and final.metrics is not None
+    assert final.metrics["max_pivot_error_mm"] <= max(off, 0.05) + 0.3, (off, final.metrics)
+    print(f"[absorb] pivot error after the quick stop {off:.3f} mm, move: {resp.reason}")
+    assert _pivot_error_mm(svc) < 0.2
     assert done.wait(10)
 
 
