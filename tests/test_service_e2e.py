@@ -406,9 +406,11 @@ def test_a_reset_right_after_a_quick_stop_waits_for_rest_and_the_next_move_runs(
     wait_for(lambda: any(u.phase == "final" for u in updates), 5.0)
     off = _pivot_error_mm(svc)
     r = client.command("reset")  # the moment the operation has ended
-    if not r.ok:  # only above the 1 mm a move absorbs
+    if not r.ok:  # only above the 1 mm a move absorbs: the reset names recover
         assert off > 0.9 and "send recover" in r.reason, (off, r.reason)
-        pytest.skip(f"the quick stop left {off:.2f} mm: recover is tested elsewhere")
+        resp, rfinal = client.recover_and_wait()
+        assert resp.accepted, resp.reason
+        expect(rfinal, "succeeded")
     assert client.state().operating_state == "ENABLED"
     resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[1])))
     assert resp.accepted, resp.reason
