@@ -346,6 +346,10 @@ def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
     ``shutdown()`` it.
     """
     try:
+        if interface == "unixcan":  # ours; also registered as a python-can entry point
+            from drivers.unixcan import UnixCanBus
+
+            return UnixCanBus(channel, **kwargs)
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
         err = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
