@@ -18,6 +18,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from types import TracebackType
@@ -223,18 +224,54 @@ class Lifecycle(Enum):
 class ArmDriver(ABC):
     """The five-joint arm as the streamer and the safety monitor see it.
 
-    Lifecycle (after ros2_control): construct, ``enable()`` (brings communication up if needed,
-    then every drive to OPERATION ENABLED), ``send_setpoint()`` each cycle, ``quick_stop()`` or
-    ``disable()``, and finally ``shutdown()`` (idempotent; also via ``with``).
+    Lifecycle (after ros2_control, :class:`Lifecycle`): construct (UNCONFIGURED), ``start()``
+    (configure the drives, start cyclic traffic: INACTIVE), ``enable()`` (every drive to
+    OPERATION ENABLED: ACTIVE), ``send_setpoint()`` each cycle from the cycle hook,
+    ``quick_stop()`` or ``disable()``, and finally ``shutdown()`` (FINALIZED; idempotent; also
+    via ``with``).
+
+    The cycle: the backend owns the fixed-rate SYNC cycle and calls the hook set with
+    :meth:`set_cycle_hook` at the start of each, so a setpoint set in cycle k goes out with
+    the same SYNC.
     """
 
     n_joints: int = N_JOINTS
+    syncs_skipped: int = 0
+    """SYNC cycles the backend skipped because a newer SYNC was already due (a late host:
+    missed cycles are skipped, never caught up); 0 for backends that never skip."""
 
     def __init__(self, *, clock: Clock | None = None) -> None:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self._closed = False
         self._last_setpoint_t_s = -math.inf
         self._shutdown_lock = threading.Lock()
+
+    @abstractmethod
+    def start(self) -> CommandResult:
+        """Configure the drives and start cyclic traffic (UNCONFIGURED -> INACTIVE);
+        idempotent."""
+
+    @property
+    @abstractmethod
+    def lifecycle(self) -> Lifecycle:
+        """Where the driver is in its lifecycle."""
+
+    @abstractmethod
+    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None:
+        """Run ``hook(now_s)`` at the start of every SYNC cycle (``now_s`` on :attr:`clock`),
+        before that cycle's setpoints go out; None removes it. A hook that raises commands
+        quick stop and is removed."""
+
+    @property
+    def sync_cycles(self) -> int | None:
+        """SYNCs sent since cyclic traffic started, when the SYNC source counts them (a
+        thread does, the kernel's broadcast manager does not: None)."""
+        return None
+
+    @property
+    def sync_description(self) -> str:
+        """Who sends SYNC, and at what period (for reports)."""
+        return ""
 
     @abstractmethod
     def enable(self, *, timeout_s: float = 2.0) -> CommandResult:

@@ -288,6 +288,11 @@ class SyncSource(ABC):
     @abstractmethod
     def description(self) -> str: ...
 
+    @property
+    def cycles(self) -> int | None:
+        """SYNCs emitted since the start, if this source counts them."""
+        return None
+
 
 class ThreadSyncSource(SyncSource):
     """A Python thread calls the cycle every period, on absolute deadlines (no drift).
@@ -300,7 +305,7 @@ class ThreadSyncSource(SyncSource):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.period_s = math.nan
-        self.cycles = 0
+        self._cycles = 0
         self.overruns = 0
 
     def start(self, bus: can.BusABC, period_s: float, cycle: Callable[[], None]) -> None:
@@ -320,7 +325,7 @@ class ThreadSyncSource(SyncSource):
                 cycle()
             except Exception:  # the cycle catches its own errors; this is the last line
                 LOG.exception("SYNC cycle failed")
-            self.cycles += 1
+            self._cycles += 1
             next_t += period_s
             delay = next_t - time.perf_counter()
             if delay < -period_s:
@@ -337,6 +342,11 @@ class ThreadSyncSource(SyncSource):
     @property
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def cycles(self) -> int:
+        """SYNCs emitted (cycles run) since the start."""
+        return self._cycles
 
     @property
     def description(self) -> str:
@@ -783,6 +793,14 @@ class CanopenArmDriver(ArmDriver):
     @property
     def tracker(self) -> DriveTracker:
         return self._tracker
+
+    @property
+    def sync_cycles(self) -> int | None:
+        return self._sync_source.cycles
+
+    @property
+    def sync_description(self) -> str:
+        return self._sync_source.description
 
     def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None:
         """Run ``hook(now_s)`` at the start of every SYNC cycle, before the RPDOs are built.

@@ -52,6 +52,8 @@ class Check(enum.Enum):
     DEADLINE = "deadline"
     CLOCK = "clock"
     STARTUP = "startup"
+    EMERGENCY_STOP = "emergency_stop"
+    SERVICE_LINK = "service_link"
 
 
 class Severity(enum.IntEnum):
@@ -113,6 +115,10 @@ class SafetyEvent:
 
 
 SEVERITY_TABLE: dict[Check, str] = {
+    Check.EMERGENCY_STOP: "HARD: an emergency stop (quick stop) was requested (latched until "
+    "reset)",
+    Check.SERVICE_LINK: "SOFT: the control process lost its link to the service (died, or "
+    "silent past the link timeout): controlled stop along the path, then hold",
     Check.NON_FINITE: "HARD: NaN or inf in any input (setpoint, measurement, time, trajectory)",
     Check.JOINT_POSITION: "HARD: outside the robot's position limits (+ tolerance)",
     Check.JOINT_VELOCITY: "HARD: planned, commanded (step / dt) or measured speed over the limit",

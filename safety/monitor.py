@@ -100,6 +100,7 @@ three 4 ms periods after t = 10 s can come out a few ns short of 12 ms)."""
 
 # lower rank = closer to the root; checks not listed rank last, in their listed order
 CAUSE_RANK: dict[Check, int] = {
+    Check.EMERGENCY_STOP: 0,
     Check.NON_FINITE: 0,
     Check.CLOCK: 0,
     Check.TRAJECTORY_FORMAT: 0,
@@ -107,6 +108,7 @@ CAUSE_RANK: dict[Check, int] = {
     Check.FEEDBACK_AGE: 1,
     Check.HEARTBEAT: 1,
     Check.BUS_ERROR: 1,
+    Check.SERVICE_LINK: 1,
     Check.DRIVE_FAULT: 2,
     Check.EMCY: 2,
 }

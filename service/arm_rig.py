@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers import cia402
-from drivers.base import open_bus
+from drivers.base import ArmDriver, open_bus
 from drivers.canopen_driver import CanopenArmDriver, CanopenConfig
 from drivers.sim_arm import SimArm
 from planning.robot import RobotDescription
@@ -97,7 +97,7 @@ class BusSniffer:
 class ArmRig:
     """The driver and, on the embedded default, the simulated arm and a sniffer."""
 
-    driver: CanopenArmDriver
+    driver: ArmDriver
     config: CanopenConfig
     interface: str
     channel: str

@@ -53,10 +53,15 @@ def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyL
     return production_limits(control_period_s, tip_speed_max_mm_s)
 
 
-def _stop_ramp(traj: Trajectory, k: int) -> StopRamp:
-    """The controlled stop from trajectory index ``k`` under the trajectory's own limits;
-    raises RuntimeError with the reason if there is none."""
-    qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+def _stop_ramp(traj: Any, k: int, qdd_max_rad_s2: FloatArray | None = None) -> StopRamp:
+    """The controlled stop from trajectory index ``k`` under ``qdd_max_rad_s2`` (5,), by
+    default the trajectory's own limits (``traj.limits_used``); ``traj`` is a ``Trajectory``
+    or anything with ``t_s``, ``q_rad``, ``qd_rad_s``, ``control_period_s``. Raises
+    RuntimeError with the reason if there is none."""
+    if qdd_max_rad_s2 is None:
+        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+    else:
+        qdd_max = np.asarray(qdd_max_rad_s2, dtype=np.float64)
     r = controlled_stop(traj, float(traj.t_s[min(k, len(traj.t_s) - 1)]), qdd_max)
     if not r.ok:
         raise RuntimeError(f"controlled stop ramp: {r.reason}")
@@ -101,6 +106,10 @@ class SafetyShell:
         self._prev_sp_qd: FloatArray | None = None
         self._lock = threading.RLock()
         self._motion = False
+        self._injected: list[SafetyEvent] = []
+        self.step_severity = 0
+        """The worst severity (0 none, 1 WARNING, 2 SOFT, 3 HARD) of the latest step's
+        findings: the loop's telemetry."""
 
     @classmethod
     def for_context(
@@ -172,6 +181,32 @@ class SafetyShell:
                 return None
             return self._on_feedback(measured, drive, None, clock(), 0.0)
 
+    def inject(self, event: SafetyEvent) -> None:
+        """A finding from outside the checks (an emergency stop, the service link lost),
+        added to the next feedback step, which is taken by the thread that owns the monitor
+        (the loop, or the idle watch), so the monitor's clock stays in order. Thread-safe.
+        Until then :attr:`latch_pending` says it is coming."""
+        with self._lock:
+            self._injected.append(event)
+
+    @property
+    def latch_pending(self) -> bool:
+        """The monitor is latched, or a SOFT/HARD finding waits for the next step."""
+        with self._lock:
+            return self.monitor.latched or any(e.severity >= Severity.SOFT for e in self._injected)
+
+    def geometry_mm(self, q_rad: FloatArray) -> tuple[float, float]:
+        """(pivot error, smallest clearance below the warning band or +inf), mm, of a
+        measured configuration (5,); NaN, NaN if it is not finite."""
+        q = [float(v) for v in q_rad]
+        if not all(math.isfinite(v) for v in q):
+            return math.nan, math.nan
+        m = checks.safety_model(self.kin, self.scene)
+        tip, wrist, d = m.arm.forward5(q)
+        pivot = m.arm.pivot_error_mm(wrist, d)
+        near = [v for _, v in m.clearance.below(tip, self.limits.organ_clearance_warning_mm, pivot)]
+        return float(pivot), float(min(near)) if near else math.inf
+
     # ------------------------------------------------------------------ CycleGuard
     def on_feedback(
         self,
@@ -204,6 +239,10 @@ class SafetyShell:
             lateness_s,
             prev_drive=self._prev_drive,
         )
+        if self._injected:
+            ev = [*ev, *self._injected]
+            self._injected = []
+        self.step_severity = 0
         self._prev_drive = drive
         if measured.ok:
             self._last_measured_q = np.asarray(measured.q_rad, dtype=np.float64)
@@ -245,6 +284,7 @@ class SafetyShell:
 
     def _decide(self, verdict: Verdict, *, send: bool) -> GuardDecision:
         for e in verdict.events:
+            self.step_severity = max(self.step_severity, int(e.severity))
             if e.severity >= Severity.WARNING:
                 self.events.append(e)
                 if self.on_event is not None:
@@ -262,19 +302,24 @@ class SafetyShell:
         return GuardDecision(action, send, reason, verdict.events)
 
     # ------------------------------------------------------------------ ramp and reports
-    def stop_ramp_for(self, traj: Trajectory) -> Callable[[int], FloatArray]:
-        """The controlled-stop ramp from trajectory index ``k`` (rows after the current one)."""
+    def stop_ramp_for(
+        self, traj: Any, qdd_max_rad_s2: FloatArray | None = None
+    ) -> Callable[[int], FloatArray]:
+        """The controlled-stop ramp from trajectory index ``k`` (rows after the current one),
+        within ``qdd_max_rad_s2`` (5,) (default: the trajectory's own limits)."""
 
         def ramp(k: int) -> FloatArray:
-            return np.asarray(_stop_ramp(traj, k).q_rad[1:])
+            return np.asarray(_stop_ramp(traj, k, qdd_max_rad_s2).q_rad[1:])
 
         return ramp
 
-    def stop_point(self, traj: Trajectory, k: int) -> tuple[float, FloatArray]:
+    def stop_point(
+        self, traj: Any, k: int, qdd_max_rad_s2: FloatArray | None = None
+    ) -> tuple[float, FloatArray]:
         """Where the controlled stop from trajectory index ``k`` comes to rest: the
         trajectory time ``tau`` (s) on the path, and the ramp's last setpoint (5,) rad (the
         same ramp as :meth:`stop_ramp_for`'s, recomputed: it is a pure function)."""
-        r = _stop_ramp(traj, k)
+        r = _stop_ramp(traj, k, qdd_max_rad_s2)
         return float(r.tau_s[-1]), np.asarray(r.q_rad[-1], dtype=np.float64)
 
     @property

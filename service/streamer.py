@@ -1,6 +1,6 @@
 """The streaming loop: one setpoint per SYNC, vetted before it goes out, feedback every cycle.
 
-The loop runs inside the driver's SYNC cycle (``CanopenArmDriver.set_cycle_hook``): the SYNC
+The loop runs inside the driver's SYNC cycle (``ArmDriver.set_cycle_hook``): the SYNC
 source is the fixed-rate timer on absolute deadlines (a thread, or the kernel's broadcast
 manager on SocketCAN), and each setpoint set in cycle k goes out in the RPDOs of the same
 SYNC. There is no second timer to drift against the SYNC.
@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.base import DriveStatus, MeasuredState
+from drivers.base import ArmDriver, DriveStatus, MeasuredState
 
 FloatArray = NDArray[np.float64]
 
@@ -82,20 +82,6 @@ class CycleGuard(Protocol):
         ...
 
 
-class DriverLike(Protocol):
-    """What the loop needs of ``CanopenArmDriver``."""
-
-    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None: ...
-
-    def read_state(self) -> MeasuredState: ...
-
-    def drive_status(self) -> DriveStatus: ...
-
-    def send_setpoint(self, q_rad: Any, t_s: float) -> Any: ...
-
-    def quick_stop(self) -> Any: ...
-
-
 class Outcome(enum.Enum):
     """How an execution ended."""
 
@@ -115,6 +101,12 @@ class Phase(enum.Enum):
     SETTLING = "settling"
     DONE = "done"
 
+
+_REQUEST_OUTCOME = {
+    "pause": Outcome.PAUSED,
+    "cancel": Outcome.CANCELLED,
+    "stop": Outcome.STOPPED_BY_SAFETY,
+}
 
 RampFn = Callable[[int], FloatArray]
 """Given the trajectory index reached, the controlled-stop ramp's setpoints (K, 5)."""
@@ -179,7 +171,7 @@ class ExecutionResult:
     trip_cycle: int | None = None
     first_sync_index: int | None = None
     """Index (0-based, since the SYNC source started) of the SYNC sent with cycle 0, when the
-    source counts its cycles (``ThreadSyncSource.cycles``); the trip's SYNC is this plus
+    source counts its cycles (``ArmDriver.sync_cycles``); the trip's SYNC is this plus
     ``trip_cycle``. Lets a bus sniffer locate the trip by frame order, not by thread time."""
     trip_decision: GuardDecision | None = None
     trajectory_setpoints_after_trip: int = 0
@@ -191,7 +183,7 @@ class ExecutionResult:
     ran: with the trajectory it gives where on the path the arm came to rest."""
     cycles_skipped: int = 0
     """SYNCs during this run whose cycle the driver skipped because a newer SYNC echo was
-    already queued (``CanopenArmDriver.syncs_skipped``; kernel SYNC only): host stalls."""
+    already queued (``ArmDriver.syncs_skipped``; kernel SYNC only): host stalls."""
 
     def summary(self, q_traj_rad: FloatArray) -> dict[str, Any]:
         """Tracking error per joint, period jitter and late cycles, as plain data."""
@@ -283,12 +275,6 @@ def merge_summaries(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _syncs_skipped(driver: object) -> int:
-    """The driver's count of skipped SYNC cycles (0 for drivers without a kernel SYNC)."""
-    n = getattr(driver, "syncs_skipped", 0)
-    return n if isinstance(n, int) else 0
-
-
 class Execution:
     """One trajectory streamed through the driver's cycle hook.
 
@@ -297,11 +283,15 @@ class Execution:
     decide when the arm is at the goal after the last setpoint. Thread-safe controls:
     :meth:`cancel` (controlled stop), :meth:`pause` (the same stop, ending ``PAUSED``) and
     :meth:`estop` (quick stop).
+
+    Either :meth:`start` installs :meth:`cycle` as the driver's cycle hook (and the end
+    removes it), or a loop that owns the hook (the control process's) calls :meth:`cycle`
+    itself each SYNC until :attr:`done`.
     """
 
     def __init__(
         self,
-        driver: DriverLike,
+        driver: ArmDriver,
         guard: CycleGuard,
         q_rad: FloatArray,
         control_period_s: float,
@@ -325,7 +315,8 @@ class Execution:
         self.k = 0
         self._t0: float | None = None
         self._first_sync: int | None = None
-        self._skipped0 = _syncs_skipped(driver)
+        self._skipped0 = driver.syncs_skipped
+        self._owns_hook = False
         self._prev_cycle_s: float | None = None
         self._ramp: FloatArray | None = None
         self._ramp_i = 0
@@ -346,7 +337,13 @@ class Execution:
     # ------------------------------------------------------------------ control
     def start(self) -> None:
         """Install the cycle hook; the next SYNC sends the first setpoint."""
-        self.driver.set_cycle_hook(self._cycle)
+        self._owns_hook = True
+        self.driver.set_cycle_hook(self.cycle)
+
+    @property
+    def done(self) -> bool:
+        """The execution has ended (:attr:`result` is set)."""
+        return self.phase is Phase.DONE
 
     def cancel(self, reason: str = "cancelled by request") -> None:
         """Controlled stop along the path (thread-safe)."""
@@ -362,6 +359,12 @@ class Execution:
                 return False
             self._requests.append(("pause", reason))
             return True
+
+    def stop(self, reason: str) -> None:
+        """Controlled stop along the path for a safety reason from outside the loop (the
+        service link lost); ends ``STOPPED_BY_SAFETY`` (thread-safe)."""
+        with self._lock:
+            self._requests.append(("stop", reason))
 
     def estop(self, reason: str = "emergency stop requested") -> None:
         """Quick stop (thread-safe)."""
@@ -384,15 +387,14 @@ class Execution:
         return float(min(self.k / max(self.q.shape[0], 1), 1.0))
 
     # ------------------------------------------------------------------ the cycle
-    def _cycle(self, now_s: float) -> None:
+    def cycle(self, now_s: float) -> None:
+        """One control cycle at ``now_s`` (the SYNC's time): read, check, update, vet, write."""
         if self.phase is Phase.DONE:
             return
         if self._t0 is None:
             self._t0 = now_s
-            source = getattr(self.driver, "sync_source", None)
-            cycles = getattr(source, "cycles", None)
-            self._first_sync = cycles if isinstance(cycles, int) else None
-            self._skipped0 = _syncs_skipped(self.driver)
+            self._first_sync = self.driver.sync_cycles
+            self._skipped0 = self.driver.syncs_skipped
         i = self.log.n
         t_plan = self._t0 + i * self.period_s
         # lateness against the previous cycle's start plus one period (the SYNC source runs
@@ -412,7 +414,11 @@ class Execution:
                 self._estop = fb
             elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
-                self._stop_kind = Outcome.PAUSED if request == "pause" else Outcome.CANCELLED
+                self._stop_kind = _REQUEST_OUTCOME[request]
+            elif request == "stop" and self._stop_kind in (Outcome.PAUSED, Outcome.CANCELLED):
+                # a safety stop while a requested ramp runs: the same ramp, ending stopped
+                self._stop_kind = Outcome.STOPPED_BY_SAFETY
+                self._trip = (i, GuardDecision(GuardAction.CONTROLLED_STOP, True, reason))
             elif request == "cancel" and self._stop_kind is Outcome.PAUSED:
                 # cancelled while its pause ramp runs: the same ramp, but it ends the run
                 self._stop_kind = Outcome.CANCELLED
@@ -540,7 +546,8 @@ class Execution:
     def _finish(self, outcome: Outcome, reason: str) -> None:
         self.phase = Phase.DONE
         self.guard.streaming = False
-        self.driver.set_cycle_hook(None)
+        if self._owns_hook:
+            self.driver.set_cycle_hook(None)
         trip_i, trip_dec = self._trip if self._trip is not None else (None, None)
         self.result = ExecutionResult(
             outcome=outcome,
@@ -556,6 +563,6 @@ class Execution:
             trajectory_setpoints_sent=self._counts["traj"],
             rejected_setpoints=self._counts["rejected"],
             stop_from_index=self._stop_from,
-            cycles_skipped=_syncs_skipped(self.driver) - self._skipped0,
+            cycles_skipped=self.driver.syncs_skipped - self._skipped0,
         )
         self._done.set()

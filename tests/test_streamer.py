@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.base import MeasuredState
+from drivers.base import ArmDriver, CommandResult, CommandStatus, Lifecycle, MeasuredState
 from service.streamer import (
     ALLOW,
     Execution,
@@ -27,10 +27,11 @@ K = 50
 Q = np.linspace(0.0, 0.1, K)[:, None] * np.ones((1, 5))  # (K, 5) rad, a straight ramp
 
 
-class FakeDriver:
+class FakeDriver(ArmDriver):
     """Holds the cycle hook; the arm is where the last setpoint put it, one cycle later."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.hook: Callable[[float], None] | None = None
         self.q = Q[0].copy()
         self.pending: np.ndarray | None = None
@@ -48,12 +49,34 @@ class FakeDriver:
     def drive_status(self) -> Any:
         return None
 
-    def send_setpoint(self, q_rad: Any, t_s: float) -> None:
+    def send_setpoint(self, q_rad: Any, t_s: float) -> CommandResult:
+        # no time-order check: the tests call the hook with times of their own
+        return self._send_setpoint(np.asarray(q_rad, dtype=float), t_s)
+
+    def _send_setpoint(self, q_rad: np.ndarray, t_s: float) -> CommandResult:
         self.sent.append(np.array(q_rad))
         self.pending = np.array(q_rad)
+        return CommandResult(CommandStatus.OK, "sent")
 
-    def quick_stop(self) -> None:
+    def quick_stop(self) -> CommandResult:
         self.quick_stops += 1
+        return CommandResult(CommandStatus.OK, "quick stop")
+
+    def start(self) -> CommandResult:
+        return CommandResult(CommandStatus.OK, "started")
+
+    @property
+    def lifecycle(self) -> Lifecycle:
+        return Lifecycle.ACTIVE
+
+    def enable(self, *, timeout_s: float = 2.0) -> CommandResult:
+        return CommandResult(CommandStatus.OK, "enabled")
+
+    def disable(self, *, timeout_s: float = 1.0) -> CommandResult:
+        return CommandResult(CommandStatus.OK, "disabled")
+
+    def _shutdown(self) -> None:
+        pass
 
 
 class ScriptedGuard:
