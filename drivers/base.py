@@ -328,16 +328,20 @@ class ArmDriver(ABC):
     def _send_setpoint(self, q_rad: FloatArray, t_s: float) -> CommandResult:
         """Backend part of ``send_setpoint``; ``q_rad`` is validated, shape (5,), finite."""
 
-    def shutdown(self) -> None:
-        """Stop all traffic and release the bus. Safe to call any number of times."""
+    def shutdown(self, *, hold: bool = False) -> None:
+        """Disable the drives, stop all traffic and release the bus. Safe to call any number
+        of times. ``hold=True``: do not command the drives at all (no disable): cyclic
+        traffic and the host heartbeat just stop, and the drives' own reactions (SYNC loss,
+        the host-heartbeat consumer 0x1016) hold them, quick-stopped; for a control process
+        that leaves an arm no service took over."""
         with self._shutdown_lock:
             if self._closed:
                 return
             self._closed = True
-        self._shutdown()
+        self._shutdown(hold=hold)
 
     @abstractmethod
-    def _shutdown(self) -> None:
+    def _shutdown(self, *, hold: bool = False) -> None:
         """Backend part of ``shutdown``; called exactly once."""
 
     @property

@@ -1150,9 +1150,9 @@ class CanopenArmDriver(ArmDriver):
 
     # -- shutdown -------------------------------------------------------------------------------
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, *, hold: bool = False) -> None:
         try:
-            if self._lifecycle in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+            if not hold and self._lifecycle in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
                 result = self._disable(timeout_s=0.25)
                 if not result.ok:
                     LOG.warning("shutdown: %s", result.reason)

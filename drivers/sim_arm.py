@@ -34,6 +34,7 @@ import signal
 import struct
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -587,6 +588,7 @@ class SimArm:
         clock: Clock | None = None,
         seed: int = 0,
         owns_bus: bool = False,
+        record_frames: int = 0,
     ) -> None:
         n = len(node_ids)
         if n < 1 or len(set(node_ids)) != n:
@@ -643,6 +645,12 @@ class SimArm:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
+        self.frames: deque[tuple[float, int, bytes]] = deque(maxlen=max(record_frames, 1))
+        """With ``record_frames`` > 0, the latest that many frames seen on the bus both ways
+        (time, COB-ID, data): the arm's view of the wire (``saroa run`` counts from it)."""
+        self._record = record_frames > 0
+        self.last_host_frame_s: float | None = None
+        """When the last frame from the host arrived (None: never)."""
         # SDO: one canopen LocalNode per drive; requests are fed to it by ``handle``.
         self._network = canopen.Network(bus)
         self._local: dict[int, canopen.LocalNode] = {}
@@ -694,6 +702,9 @@ class SimArm:
                 return
             now = self.clock.monotonic() if now_s is None else now_s
             with self._lock:
+                self.last_host_frame_s = now
+                if self._record:
+                    self.frames.append((now, msg.arbitration_id, bytes(msg.data)))
                 self._dispatch(msg.arbitration_id, bytes(msg.data), now)
         except Exception:
             self.rx_errors += 1
@@ -802,6 +813,8 @@ class SimArm:
         self._send(cob_id, data)
 
     def _send(self, cob_id: int, data: bytes) -> None:
+        if self._record:
+            self.frames.append((self.clock.monotonic(), cob_id, data))
         try:
             self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
         except can.CanError:
@@ -1024,6 +1037,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", default=None, help="robot description TOML (limits)")
     parser.add_argument("--log-level", default="INFO")
     parser.add_argument("--report-json", default=None, help="write the final states here")
+    parser.add_argument("--handle", default=None, help="serve fault injection on this socket")
+    parser.add_argument("--record-frames", type=int, default=0, help="keep the last N frames")
+    parser.add_argument(
+        "--exit-when-orphaned-s",
+        type=float,
+        default=None,
+        help="exit once no frame came from the bus for this long (after the first one)",
+    )
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority (0: none); the simulated drives stand for hardware",
+    )
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
@@ -1059,6 +1086,7 @@ def main(argv: list[str] | None = None) -> int:
             sync_period_s=args.sync_period_s,
             sync_loss_timeout_s=args.sync_loss_timeout_s,
             owns_bus=True,
+            record_frames=args.record_frames,
         )
     except InvalidInputError as exc:
         bus.shutdown()
@@ -1071,12 +1099,41 @@ def main(argv: list[str] | None = None) -> int:
 
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, on_signal) if in_main else None
+    if args.rt_priority > 0 and hasattr(os, "sched_setscheduler"):
+        try:  # before the arm's thread starts: it inherits the policy
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        except OSError as exc:
+            LOG.warning(
+                "sim arm: SCHED_FIFO %d refused (%s); normal priority", args.rt_priority, exc
+            )
+    handle = None
     try:
         with arm:
             arm.start()
+            if args.handle is not None:
+                from drivers.sim_handle import SimHandleServer
+
+                handle = SimHandleServer(arm, args.handle, done.set)
             LOG.info("sim arm: nodes %s on %s %s", args.nodes, args.interface, args.channel)
+            print(json.dumps({"ready": True, "pid": os.getpid()}), flush=True)
+            t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
             with contextlib.suppress(KeyboardInterrupt):
-                done.wait(args.duration_s)
+                while not done.is_set():
+                    left = None if t_end is None else t_end - time.monotonic()
+                    if left is not None and left <= 0:
+                        break
+                    done.wait(0.5 if left is None else min(left, 0.5))
+                    last = arm.last_host_frame_s
+                    orphan = args.exit_when_orphaned_s
+                    if (
+                        orphan is not None
+                        and last is not None
+                        and arm.clock.monotonic() - last > orphan
+                    ):
+                        LOG.info("sim arm: no frame for %.1f s: exiting", orphan)
+                        break
+            if handle is not None:
+                handle.close()
             LOG.info(
                 "sim arm: %d SYNCs, states %s, q_rad %s",
                 arm.sync_count,

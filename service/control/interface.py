@@ -477,8 +477,9 @@ class SimArmHandle(ABC):
         """The node sends nothing at all (cable cut)."""
 
     @abstractmethod
-    def drop_feedback(self, node_id: int, count: int = 1, probability: float = 1.0) -> None:
-        """Drop the next ``count`` TPDOs of the node, each with ``probability``."""
+    def drop_feedback(self, node_id: int, count: int = 1, probability: float = 0.0) -> None:
+        """Drop the node's next ``count`` TPDOs, and after them each with ``probability``
+        (``count=0, probability=0`` ends it)."""
 
     @abstractmethod
     def delay_feedback(self, node_id: int, delay_s: float) -> None:
@@ -674,7 +675,8 @@ class ControlConfig:
     reported). ``robot_file``: the robot description (None: the packaged one).
     ``takeover``: take the arm over from a control process whose link is still alive
     (otherwise refused while another service holds it). ``driver_options``: extra
-    ``CanopenConfig`` fields (``feedback_timeout_s``, ...).
+    ``CanopenConfig`` fields (``feedback_timeout_s``, ...). ``sim_sync_loss_timeout_s``: the
+    simulated drives' SYNC-loss reaction time.
     """
 
     run_dir: str
@@ -693,3 +695,9 @@ class ControlConfig:
     takeover: bool = False
     sim_sync_loss_timeout_s: float = 0.05
     driver_options: dict[str, Any] = field(default_factory=dict)
+    link_timeout_s: float | None = None
+    """None: :data:`LINK_TIMEOUT_S` (tests shorten these three)."""
+    orphan_hold_s: float | None = None
+    """None: :data:`ORPHAN_HOLD_S`."""
+    orphan_exit_s: float | None = None
+    """None: :data:`ORPHAN_EXIT_S`."""
