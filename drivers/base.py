@@ -18,6 +18,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from types import TracebackType
@@ -223,18 +224,54 @@ class Lifecycle(Enum):
 class ArmDriver(ABC):
     """The five-joint arm as the streamer and the safety monitor see it.
 
-    Lifecycle (after ros2_control): construct, ``enable()`` (brings communication up if needed,
-    then every drive to OPERATION ENABLED), ``send_setpoint()`` each cycle, ``quick_stop()`` or
-    ``disable()``, and finally ``shutdown()`` (idempotent; also via ``with``).
+    Lifecycle (after ros2_control, :class:`Lifecycle`): construct (UNCONFIGURED), ``start()``
+    (configure the drives, start cyclic traffic: INACTIVE), ``enable()`` (every drive to
+    OPERATION ENABLED: ACTIVE), ``send_setpoint()`` each cycle from the cycle hook,
+    ``quick_stop()`` or ``disable()``, and finally ``shutdown()`` (FINALIZED; idempotent; also
+    via ``with``).
+
+    The cycle: the backend owns the fixed-rate SYNC cycle and calls the hook set with
+    :meth:`set_cycle_hook` at the start of each, so a setpoint set in cycle k goes out with
+    the same SYNC.
     """
 
     n_joints: int = N_JOINTS
+    syncs_skipped: int = 0
+    """SYNC cycles the backend skipped because a newer SYNC was already due (a late host:
+    missed cycles are skipped, never caught up); 0 for backends that never skip."""
 
     def __init__(self, *, clock: Clock | None = None) -> None:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self._closed = False
         self._last_setpoint_t_s = -math.inf
         self._shutdown_lock = threading.Lock()
+
+    @abstractmethod
+    def start(self) -> CommandResult:
+        """Configure the drives and start cyclic traffic (UNCONFIGURED -> INACTIVE);
+        idempotent."""
+
+    @property
+    @abstractmethod
+    def lifecycle(self) -> Lifecycle:
+        """Where the driver is in its lifecycle."""
+
+    @abstractmethod
+    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None:
+        """Run ``hook(now_s)`` at the start of every SYNC cycle (``now_s`` on :attr:`clock`),
+        before that cycle's setpoints go out; None removes it. A hook that raises commands
+        quick stop and is removed."""
+
+    @property
+    def sync_cycles(self) -> int | None:
+        """SYNCs sent since cyclic traffic started, when the SYNC source counts them (a
+        thread does, the kernel's broadcast manager does not: None)."""
+        return None
+
+    @property
+    def sync_description(self) -> str:
+        """Who sends SYNC, and at what period (for reports)."""
+        return ""
 
     @abstractmethod
     def enable(self, *, timeout_s: float = 2.0) -> CommandResult:
@@ -291,16 +328,20 @@ class ArmDriver(ABC):
     def _send_setpoint(self, q_rad: FloatArray, t_s: float) -> CommandResult:
         """Backend part of ``send_setpoint``; ``q_rad`` is validated, shape (5,), finite."""
 
-    def shutdown(self) -> None:
-        """Stop all traffic and release the bus. Safe to call any number of times."""
+    def shutdown(self, *, hold: bool = False) -> None:
+        """Disable the drives, stop all traffic and release the bus. Safe to call any number
+        of times. ``hold=True``: do not command the drives at all (no disable): cyclic
+        traffic and the host heartbeat just stop, and the drives' own reactions (SYNC loss,
+        the host-heartbeat consumer 0x1016) hold them, quick-stopped; for a control process
+        that leaves an arm no service took over."""
         with self._shutdown_lock:
             if self._closed:
                 return
             self._closed = True
-        self._shutdown()
+        self._shutdown(hold=hold)
 
     @abstractmethod
-    def _shutdown(self) -> None:
+    def _shutdown(self, *, hold: bool = False) -> None:
         """Backend part of ``shutdown``; called exactly once."""
 
     @property
@@ -346,6 +387,10 @@ def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
     ``shutdown()`` it.
     """
     try:
+        if interface == "unixcan":  # ours; also registered as a python-can entry point
+            from drivers.unixcan import UnixCanBus
+
+            return UnixCanBus(channel, **kwargs)
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
         err = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
