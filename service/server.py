@@ -464,6 +464,16 @@ class SaroaService:
         self._status = st
         return st
 
+    def _fresh_status(self, after_s: float, wait_s: float = 0.5) -> ControlStatus:
+        """A status polled after ``after_s`` (the link polls every 20 ms): what a command
+        just did is in it."""
+        t_end = time.monotonic() + wait_s
+        st = self._status_now()
+        while st.t_s < after_s and time.monotonic() < t_end:
+            time.sleep(0.005)
+            st = self._status_now()
+        return st
+
     def _measured(self, label: str, wait_s: float = CURRENT_STATE_WAIT_S) -> ControlStatus:
         """The latest status with valid feedback, waiting up to ``wait_s`` for one (MoveIt's
         ``waitForCurrentState``); raises :class:`StateStale` naming the feedback's age."""
@@ -1355,7 +1365,7 @@ class SaroaService:
             return None
         if job.call == "enable":
             res = c.enable(timeout_s=self.settings.bus.enable_timeout_s)
-            st = self._status_now()
+            st = self._fresh_status(time.monotonic())
             cause = _cause_reason(st)
             return lc.ControlDone(
                 "enable",
@@ -1380,13 +1390,7 @@ class SaroaService:
                     "send recover",
                 )
             res = c.reset()
-            st = self._status_now()
-            return lc.ControlDone(
-                "reset",
-                res.ok,
-                res.reason if res.ok else _result_text(res),
-                latched=res.ok and st.monitor_latched,
-            )
+            return lc.ControlDone("reset", res.ok, res.reason if res.ok else _result_text(res))
         if job.call in ("end_realign", "restore_monitor"):
             st = self._status_now()
             if job.call == "restore_monitor":
