@@ -280,6 +280,36 @@ def schema() -> None:
     emit_json(json_schemas())
 
 
+@app.command("journal")
+def journal_cmd(
+    journal: Annotated[
+        Path | None,
+        typer.Option("--journal", help="the journal file (default: the settings' journal_path)"),
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """List the journal's operations: start, end, result and reason (interrupted included)."""
+    from service.journal import JournalError, journal_report
+
+    if journal is None:
+        from service.settings import load_settings
+
+        try:
+            journal = load_settings(config).journal_path
+        except ValueError as exc:
+            fail(str(exc).splitlines()[0] if str(exc) else repr(exc))
+    try:
+        report = journal_report(journal)
+    except JournalError as exc:
+        fail(str(exc))
+    if as_json:
+        emit_json(report.to_json())
+    else:
+        for line in report.lines():
+            typer.echo(line)
+
+
 @app.command()
 def replay(
     file: Annotated[Path, typer.Argument(help="an operation's .rrd recording")],
