@@ -5,7 +5,8 @@ share the service's interpreter. Building a roadmap or running qhull/TOPPRA hold
 for tens of milliseconds at a time, long enough for the drives to see SYNC or heartbeat loss
 (measured: a 0.25 s cold plan in a worker thread tripped the 50 ms feedback watchdog). So
 plans are computed in one worker process (``spawn``: no threads are forked), which keeps the
-roadmaps cached per scene, planner and seed.
+roadmaps cached per scene, planner and seed (an LRU of
+``service.planning_job.ROADMAP_CACHE_SIZE`` per scene; seeds are limited to ``0..api.SEED_MAX``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ _CONTEXTS: dict[str, Any] = {}
 
 @dataclass(frozen=True)
 class PlanJob:
-    """Everything the worker needs (picklable)."""
+    """Everything the worker needs (picklable). ``seed`` must be in ``0..api.SEED_MAX``
+    (:class:`service.planning_job.BadInput` otherwise, before it is queued)."""
 
     scene: str
     scene_path: str | None
@@ -45,6 +47,11 @@ class PlanJob:
     velocity_scaling: float
     acceleration_scaling: float
     tip_speed_max_mm_s: float
+
+    def __post_init__(self) -> None:
+        from service.planning_job import check_seed
+
+        check_seed(self.seed)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,7 @@ from planning.metrics import path_metrics
 from planning.planner import Planner, PlannerParams, PlanResult, make_planner
 from planning.robot import RobotDescription, load_robot
 from planning.scene import Scene, SceneError, load_scene
+from service.api import SEED_MAX
 
 FloatArray = NDArray[np.float64]
 
@@ -41,14 +43,34 @@ def parse_point_mm(text: str, label: str) -> FloatArray:
     return np.asarray(vals)
 
 
+ROADMAP_CACHE_SIZE = 8
+"""Built planners (each with its roadmap, about 0.5 MB) one :class:`PlanningContext` keeps:
+the least recently used (planner, seed) is dropped beyond this. The service's common case
+is two (both planners on the default seed); a client cycling seeds costs a roadmap build
+per plan (0.1-0.5 s, in the planning process) but no memory beyond this bound."""
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` if it is in the documented range ``0..api.SEED_MAX``; else :class:`BadInput`
+    naming the value and the range."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise BadInput(f"seed {seed!r} outside [0, {SEED_MAX}]")
+    return seed
+
+
 @dataclass
 class PlanningContext:
-    """A scene with its kinematics and built planners, cached by (scene, planner, seed)."""
+    """A scene with its kinematics and built planners, cached by (planner, seed): an LRU of
+    at most :data:`ROADMAP_CACHE_SIZE` (``cache_size``; None: unbounded, for benchmarks that
+    measure what the bound saves)."""
 
     robot: RobotDescription
     scene: Scene
     kin: SaroaKinematics
-    planners: dict[tuple[str, int], Planner]
+    planners: OrderedDict[tuple[str, int], Planner] = field(default_factory=OrderedDict)
+    cache_size: int | None = ROADMAP_CACHE_SIZE
+    builds: int = 0
+    """Planners built so far (a cache miss each)."""
 
     @classmethod
     def open(cls, scene_arg: str, robot: RobotDescription | None = None) -> PlanningContext:
@@ -58,19 +80,27 @@ class PlanningContext:
         except SceneError as exc:
             raise BadInput(str(exc)) from exc
         rb = robot or load_robot()
-        return cls(rb, scene, SaroaKinematics(rb, scene.setup), {})
+        return cls(rb, scene, SaroaKinematics(rb, scene.setup))
 
     def planner(self, kind: str, seed: int = 0) -> Planner:
-        """The built planner of this kind and seed (built once, then cached)."""
-        key = (kind, seed)
-        if key not in self.planners:
-            try:
-                p = make_planner(kind, self.kin, self.scene, PlannerParams(seed=seed))
-            except ValueError as exc:
-                raise BadInput(str(exc)) from exc
-            p.build()
-            self.planners[key] = p
-        return self.planners[key]
+        """The built planner of this kind and seed (built on a miss, then cached; the least
+        recently used beyond :attr:`cache_size` is dropped). Raises :class:`BadInput` for a
+        seed outside ``0..SEED_MAX`` or an unknown kind."""
+        key = (kind, check_seed(seed))
+        found = self.planners.get(key)
+        if found is not None:
+            self.planners.move_to_end(key)
+            return found
+        try:
+            p = make_planner(kind, self.kin, self.scene, PlannerParams(seed=seed))
+        except ValueError as exc:
+            raise BadInput(str(exc)) from exc
+        p.build()
+        self.builds += 1
+        self.planners[key] = p
+        while self.cache_size is not None and len(self.planners) > self.cache_size:
+            self.planners.popitem(last=False)
+        return p
 
 
 @dataclass(frozen=True)
