@@ -78,7 +78,7 @@ from service.control.interface import (
     ServoSpec,
     TelemetryBatch,
 )
-from service.journal import Journal
+from service.journal import Journal, interrupted_operations, recording_status
 from service.lifecycle import OperatingState
 from service.plan_worker import PlanJob, PlanWorker, ResumeJob
 from service.planning_job import BadInput, PlanningContext
@@ -200,6 +200,8 @@ class OpData:
     """When to close the recording (:data:`RECORD_AFTER_STOP_S` after the final)."""
     recording_error: str | None = None
     plan_response: api.PlanResponse | None = None
+    progress_journaled: int = 0
+    """Tenths of progress already journaled (``operation_progress``)."""
     model: Any = None
     """The safety model (FK, exact clearance) for the extremes, made on first use."""
     next_segment: tuple[Trajectory, SegmentSpec] | None = None
@@ -280,6 +282,8 @@ class SaroaService:
             previous_records=len(scan.records),
             previous_torn_tail=scan.torn_tail,
         )
+        for gone in interrupted_operations(scan):  # a previous process died mid-operation
+            self._journal("operation_interrupted", **gone.record_payload())
         self.worker = PlanWorker()
         if self.control is None:
             from service.control.client import ProcessArmControl
@@ -289,7 +293,8 @@ class SaroaService:
         if not res.ok:
             self.worker.close()
             raise RuntimeError(f"the control process did not start: {res.reason}")
-        self._status = self.control.status()
+        self._status = self._fresh_status(time.monotonic())
+        self.life = _initial_life(self._status)
         self.session = open_session(
             mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
         )
@@ -663,7 +668,14 @@ class SaroaService:
         elif isinstance(effect, lc.Reply):
             self._reply_effect(effect)
         elif isinstance(effect, lc.Journal):
-            self._journal(effect.record_type, **dict(effect.fields))
+            fields = dict(effect.fields)
+            if effect.record_type == "operation_start":
+                data = self._ops.get(str(fields.get("operation_id")))
+                if data is not None:
+                    rec = data.recorder
+                    fields["plan_id"] = data.plan.plan_id if data.plan is not None else None
+                    fields["recording"] = str(rec.path) if rec is not None and rec.path else None
+            self._journal(effect.record_type, **fields)
         elif isinstance(effect, lc.PublishState):
             if effect.state is OperatingState.ENABLED:
                 self._root_cause_held = False  # cleared: the next trip is a new root cause
@@ -743,6 +755,11 @@ class SaroaService:
         summary.update(outcome=f.result, reason=f.reason)
         rec_path = str(data.recorder.path) if data.recorder and data.recorder.path else None
         rec_err = data.recording_error or _recording_error(data.recorder)
+        recording = recording_status(
+            rec_path,
+            enabled=self.settings.record,
+            errors=[rec_err] if rec_err else [],
+        )
         self._journal(
             "operation_result",
             operation_id=f.op_id,
@@ -752,8 +769,7 @@ class SaroaService:
             safety_event=data.trip,
             safety_findings=list(data.findings),
             summary=summary,
-            recording=rec_path,
-            recording_error=rec_err,
+            recording=recording,
         )
         event_msg = _event_msg(data.trip) if data.trip is not None else None
         if data.recorder is not None:
@@ -1523,6 +1539,14 @@ class SaroaService:
                 if now - data.last_progress_s >= self.settings.progress_period_s:
                     data.last_progress_s = now
                     self._put_update(data, "progress")
+                step = int(data.progress * 10)
+                if step > data.progress_journaled:  # the journal's trace for a kill -9
+                    data.progress_journaled = step
+                    self._journal(
+                        "operation_progress",
+                        operation_id=op.op_id,
+                        progress=round(data.progress, 3),
+                    )
         with self._lock:
             due = [d for d in self._closing if d.close_at_s is not None and now >= d.close_at_s]
             self._closing = [d for d in self._closing if d not in due]
@@ -1641,6 +1665,23 @@ class SaroaService:
             fault_latched=st.monitor_latched or life.arm is lc.Arm.FAULT,
             last_safety_event=self._last_event,
         )
+
+
+def _initial_life(st: ControlStatus) -> lc.Life:
+    """The lifecycle's first state, from the arm as the control process has it: a new one
+    comes up disabled; one taken over from a service that died holds the arm (latched)."""
+    from drivers.base import Lifecycle
+
+    if st.lifecycle is not Lifecycle.ACTIVE:
+        return lc.Life()
+    if st.monitor_latched:
+        cause = (st.monitor_cause or {}).get("reason", "latched")
+        return lc.Life(
+            arm=lc.Arm.FAULT,
+            reason=f"took the arm over from a previous service, holding; safety latched: "
+            f"{cause}; send reset",
+        )
+    return lc.Life(arm=lc.Arm.ENABLED, reason="took the arm over, enabled, holding position")
 
 
 def _result_text(res: ControlResult) -> str:

@@ -288,7 +288,8 @@ def test_finding_7_a_full_recordings_disk_is_named_in_the_final(tmp_path: Path) 
                 assert err, final.metrics
             records = read_journal(tmp_path / "j.jsonl").records
             res = [r for r in records if r["type"] == "operation_result"]
-            assert res and res[-1].get("recording_error"), res[-1]
+            assert res and res[-1]["recording"]["status"] == "failed", res[-1]
+            assert res[-1]["recording"]["reason"], res[-1]
         finally:
             svc.stop("test done")
 
