@@ -658,7 +658,27 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
+    """kill -9 of ``saroa serve`` mid-move: the control process brings the arm to a
+    controlled stop along the path and holds it under the monitor (never a limp arm); the
+    planning process goes with the service; the restarted service takes the arm over as it
+    is (FAULT, latched, holding), journals the killed operation as interrupted, and a
+    SIGTERM then stops everything."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "saroa.toml"
     cfg.write_text(
@@ -667,52 +687,78 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
     )
     log = tmp_path / "serve.log"
     proc = _serve(cfg, log)
+    control_pids: list[int] = []
     try:
         with connect_when_up(endpoint) as c:
             assert c.command("enable").ok and c.command("reset").ok
             resp = c.execute(api.ExecuteRequest(plan=goal(FAR)))
-            assert resp.accepted
+            assert resp.accepted, resp.reason
             time.sleep(1.5)
             children = _children(proc.pid)
-            assert children, "the planning process"
-            snap = c.state()  # still moving (a host stall may have stopped it: say why)
+            control_pids = [p for p in children if "service.control" in _cmdline(p)]
+            planning = [p for p in children if "multiprocessing" in _cmdline(p)]
+            assert control_pids and planning, [_cmdline(p) for p in children]
+            snap = c.state()
             assert snap.operating_state == "BUSY", f"{snap.operating_state}: {snap.reason}"
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
             wait_for(lambda: not c.alive(), 10)  # the liveliness token went with it
-            # the planning process does not outlive the service
-            wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in children), 10)
+            # the planning process does not outlive the service; the control process does
+            wait_for(lambda: not any(_alive(p) for p in planning), 15)
+            assert all(_alive(p) for p in control_pids)
     finally:
         if proc.poll() is None:
             proc.kill()
     scan = read_journal(tmp_path / "journal.jsonl")
-    assert scan.seq_contiguous
-    types = [r["type"] for r in scan.records]
-    assert "operation_start" in types and types[0] == "startup"
     started = [r for r in scan.records if r["type"] == "operation_start"]
     finished = {r.get("operation_id") for r in scan.records if r["type"] == "operation_result"}
-    # it died mid-motion: no result record
-    assert started[-1]["operation_id"] not in finished, [
-        r for r in scan.records if r["type"] == "operation_result"
-    ]
+    assert started and started[-1]["operation_id"] not in finished  # it died mid-motion
+    killed = started[-1]["operation_id"]
     proc2 = _serve(cfg, log)
     try:
         with connect_when_up(endpoint) as c:
             snap = c.state()
-            assert snap.operating_state == "DISABLED" and snap.fault_latched
+            # taken over: the control process stopped the move along its path and held
+            assert snap.operating_state == "FAULT" and snap.fault_latched, snap
+            assert "took the arm over" in snap.reason, snap.reason
             assert snap.operation_id is None
-            m0 = snap.measured_joints_rad
+            m0 = np.asarray(snap.measured_joints_rad, float)
             time.sleep(0.5)
-            m1 = c.state().measured_joints_rad
-            assert np.allclose(np.asarray(m0, float), np.asarray(m1, float), atol=1e-6)
+            m1 = np.asarray(c.state().measured_joints_rad, float)
+            np.testing.assert_allclose(m0, m1, atol=1e-4)  # held, not drifting, not limp
             with pytest.raises(ServiceError) as refused:
                 c.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
             assert refused.value.error == "faulted"
+            reset_or_recover(c)  # the operator takes it from there
+            resp, final = c.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0])))
+            assert resp.accepted, resp.reason
+            expect(final, "succeeded")
         proc2.send_signal(signal.SIGTERM)
         assert proc2.wait(30) == 0
     finally:
         if proc2.poll() is None:
             proc2.kill()
+    wait_for(lambda: not any(_alive(p) for p in control_pids), 15)
     scan2 = read_journal(tmp_path / "journal.jsonl")
     assert scan2.seq_contiguous and len(scan2.records) > len(scan.records)
+    gone = [r for r in scan2.records if r["type"] == "operation_interrupted"]
+    assert [r["operation_id"] for r in gone] == [killed], gone
+    assert gone[0]["last_progress"] is not None and gone[0]["recording"], gone[0]
     assert scan2.records[-1]["type"] == "shutdown"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "journal",
+            "--journal",
+            str(tmp_path / "journal.jsonl"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    ops = {o["operation_id"]: o for o in json.loads(out.stdout)["operations"]}
+    assert ops[killed]["result"] == "interrupted", ops[killed]
