@@ -755,6 +755,7 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
             str(tmp_path / "journal.jsonl"),
             "--json",
         ],
+        check=False,
         capture_output=True,
         text=True,
         timeout=60,
