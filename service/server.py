@@ -618,6 +618,7 @@ class SaroaService:
             query.reply(query.key_expr, obj.model_dump_json().encode())
         except Exception as exc:
             self.errors.append(f"reply: {exc!r}")
+        _finish(query)
 
     def _reply_err(self, query: zenoh.Query, error: str, message: str) -> None:
         code = error if error in ERROR_CODES else "internal"
@@ -626,6 +627,7 @@ class SaroaService:
             query.reply_err(err.model_dump_json().encode())
         except Exception as exc:
             self.errors.append(f"reply_err: {exc!r}")
+        _finish(query)
 
     def _answer(
         self, rid: int, obj: BaseModel | None = None, *, error: tuple[str, str] | None = None
@@ -1665,6 +1667,14 @@ class SaroaService:
             fault_latched=st.monitor_latched or life.arm is lc.Arm.FAULT,
             last_safety_event=self._last_event,
         )
+
+
+def _finish(query: zenoh.Query) -> None:
+    """The query's last reply is out: finalize it now (a client's default consolidation
+    waits for the final; dropping our reference later, when some thread lets go of it, could
+    hold the reply back until the client's timeout)."""
+    with contextlib.suppress(Exception):
+        query.drop()
 
 
 def _initial_life(st: ControlStatus) -> lc.Life:
