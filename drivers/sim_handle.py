@@ -5,7 +5,9 @@ One Unix stream socket (mode 0600), one JSON object per line each way: a request
 ``{"op": NAME, "args": {...}}``, a reply ``{"ok": true, "value": ...}`` or ``{"ok": false,
 "error": REASON}``. The operations are :data:`OPS`, each a method of
 :class:`drivers.sim_arm.SimArm` (fault injection and observation), plus ``frames`` (every
-recorded frame as ``[t_s, cob_id, hex]``), ``clear_frames`` and ``shutdown``. A request that
+recorded frame as ``[t_s, cob_id, hex]``), ``clear_frames`` and ``shutdown``. A reply's
+``t_s`` is the arm's clock (``time.monotonic()``) once the request was carried out: when an
+injected fault took effect. A request that
 is not one of them, or whose arguments do not fit, gets an error reply and changes nothing.
 This is a test and ``saroa run --inject`` facility: it never runs on a real arm.
 """
@@ -142,7 +144,7 @@ class SimHandleServer:
                 raise ValueError(op)
         except (ValueError, KeyError, TypeError) as exc:
             return {"ok": False, "error": f"{op}: {exc}"}
-        return {"ok": True, "value": value}
+        return {"ok": True, "value": value, "t_s": arm.clock.monotonic()}
 
     def close(self) -> None:
         self._stop.set()

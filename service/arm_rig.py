@@ -76,21 +76,26 @@ class BusSniffer:
 
     def counts(self) -> dict[str, int]:
         """Frames seen by kind: sync, rpdo, tpdo, heartbeat, emcy, other."""
-        out = {"sync": 0, "rpdo": 0, "tpdo": 0, "heartbeat": 0, "emcy": 0, "other": 0}
-        for _, cob, _ in list(self.frames):
-            if cob == cia402.SYNC_COB_ID:
-                out["sync"] += 1
-            elif 0x201 <= cob <= 0x27F:
-                out["rpdo"] += 1
-            elif 0x181 <= cob <= 0x1FF:
-                out["tpdo"] += 1
-            elif 0x701 <= cob <= 0x77F:
-                out["heartbeat"] += 1
-            elif 0x081 <= cob <= 0x0FF:
-                out["emcy"] += 1
-            else:
-                out["other"] += 1
-        return out
+        return count_frames(list(self.frames))
+
+
+def count_frames(frames: list[tuple[float, int, bytes]]) -> dict[str, int]:
+    """Frames (time, COB-ID, data) by kind: sync, rpdo, tpdo, heartbeat, emcy, other."""
+    out = {"sync": 0, "rpdo": 0, "tpdo": 0, "heartbeat": 0, "emcy": 0, "other": 0}
+    for _, cob, _ in frames:
+        if cob == cia402.SYNC_COB_ID:
+            out["sync"] += 1
+        elif 0x201 <= cob <= 0x27F:
+            out["rpdo"] += 1
+        elif 0x181 <= cob <= 0x1FF:
+            out["tpdo"] += 1
+        elif 0x701 <= cob <= 0x77F:
+            out["heartbeat"] += 1
+        elif 0x081 <= cob <= 0x0FF:
+            out["emcy"] += 1
+        else:
+            out["other"] += 1
+    return out
 
 
 @dataclass

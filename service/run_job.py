@@ -1,10 +1,20 @@
 """``saroa run``: plan, time, preflight and stream to the arm, with optional fault injection.
 
-The embedded default runs everything in this process: the simulated arm on python-can's
-virtual bus, the CANopen driver, the safety monitor and the streaming loop. Injected faults
-act where a real fault would: on the simulated drives (stuck joint, feedback drops, an EMCY,
-a silent heartbeat, an encoder drift), on the setpoint stream (an organ-bound or NaN
-setpoint), or on the host (a stall of the cycle thread).
+:func:`run` plans and times in this process and streams through the control process
+(:mod:`service.control`, the same one ``saroa serve`` uses): on the embedded default
+(``--interface virtual`` or ``unixcan``) the simulated arm runs in a process of its own on
+the unixcan bus; on ``socketcan`` the arm (real, or ``saroa sim-arm``) must already be on
+the channel. Injected faults act where a real fault would: on the simulated drives (stuck
+joint, feedback drops, an EMCY, a silent heartbeat, an encoder drift) through the arm's
+fault-injection handle, on the setpoint stream (an organ-bound setpoint; a NaN setpoint
+never reaches the loop: the control process refuses the segment), or on the host (the
+control process stopped with SIGSTOP for 0.6 s, a stall of the whole loop). Bus frames are
+counted from the simulated arm's own record of the wire (embedded) or by a sniffer on the
+channel (socketcan).
+
+The in-process helpers below (:func:`execute_on_rig`, :func:`wait_for_feedback`,
+:func:`gc_frozen`) are what ``saroa serve`` used before the control process; they stay for
+it and the benchmarks until they move onto :class:`service.control.interface.ArmControl`.
 """
 
 from __future__ import annotations
@@ -12,6 +22,11 @@ from __future__ import annotations
 import contextlib
 import enum
 import gc
+import math
+import os
+import shutil
+import signal
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -25,10 +40,23 @@ from drivers.base import MeasuredState
 from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
 from planning.timing import Trajectory, time_parameterize
-from service.arm_rig import ArmRig, open_rig
+from safety import checks
+from safety.config import CONTROL_RATE_HZ, TIP_SPEED_MAX_MM_S, production_limits
+from service.arm_rig import ArmRig, BusSniffer, count_frames
+from service.control.interface import (
+    ArmControl,
+    ControlConfig,
+    ControlEvent,
+    ControlStatus,
+    EventKind,
+    MonitorSpec,
+    SegmentSpec,
+    SimArmHandle,
+    TelemetryBatch,
+)
 from service.planning_job import BadInput, PlanningContext, plan_between
 from service.safety_shell import SafetyShell
-from service.streamer import Execution, ExecutionResult, Outcome
+from service.streamer import KIND_RAMP, KIND_TRAJECTORY, Execution, ExecutionResult
 
 FloatArray = NDArray[np.float64]
 
@@ -47,13 +75,50 @@ class Fault(enum.Enum):
     HOST_STALL = "host-stall"
 
 
+DRIVE_FAULTS = {
+    Fault.PIVOT_DRIFT,
+    Fault.STUCK_JOINT,
+    Fault.DROP_FEEDBACK,
+    Fault.DELAY_FEEDBACK,
+    Fault.HEARTBEAT_LOSS,
+    Fault.EMCY,
+}
+"""Faults applied on the simulated drives (through :class:`SimArmHandle`)."""
+HOST_STALL_S = 0.6
+"""How long ``host-stall`` stops the control process (SIGSTOP, then SIGCONT)."""
+
+
+def apply_drive_fault(sim: SimArmHandle, fault: Fault, nodes: tuple[int, ...]) -> None:
+    """One drive-side fault on the simulated arm, as a real fault would act."""
+    if fault is Fault.PIVOT_DRIFT:
+        sim.drift_joint(nodes[4], 0.05)  # q5 reads 0.05 rad/s away from where it is driven
+    elif fault is Fault.STUCK_JOINT:
+        sim.stick_joint(nodes[0])
+    elif fault is Fault.DROP_FEEDBACK:
+        sim.drop_feedback(nodes[1], count=10_000)
+    elif fault is Fault.DELAY_FEEDBACK:
+        sim.delay_feedback(nodes[1], 0.25)
+    elif fault is Fault.HEARTBEAT_LOSS:
+        sim.silence_heartbeat(nodes[2])
+    elif fault is Fault.EMCY:
+        sim.inject_emcy(nodes[3], 0x2310)  # CiA 402: continuous over-current
+
+
+def heal_drive_faults(sim: SimArmHandle, nodes: tuple[int, ...]) -> None:
+    """End the communication faults after the trip, so the final state can be read."""
+    sim.drop_feedback(nodes[1], count=0, probability=0.0)
+    sim.delay_feedback(nodes[1], 0.0)
+    sim.silence_heartbeat(nodes[2], False)
+    sim.drift_joint(nodes[4], 0.0)
+
+
 @dataclass
 class Injector:
     """Applies one fault at ``at_s`` after the start of the execution."""
 
     fault: Fault
     at_s: float
-    rig: ArmRig
+    rig: ArmRig | None
     kin: SaroaKinematics
     scene: Scene
     traj_q: FloatArray
@@ -67,8 +132,8 @@ class Injector:
 
     def heal(self) -> None:
         """End the communication faults after the trip, so the final state can be read."""
-        sim = self.rig.sim
-        if sim is None:
+        sim = self.rig.sim if self.rig is not None else None
+        if sim is None or self.rig is None:
             return
         nodes = self.rig.config.node_ids
         sim.drop_feedback(nodes[1], count=0, probability=0.0)
@@ -138,6 +203,8 @@ class Injector:
             self._apply_once()
 
     def _apply_once(self) -> None:
+        if self.rig is None:
+            return
         sim = self.rig.sim
         nodes = self.rig.config.node_ids
         if self.fault is Fault.HOST_STALL:
@@ -161,9 +228,11 @@ class Injector:
 
 @dataclass
 class RunReport:
-    """Everything ``saroa run --json`` prints."""
+    """Everything ``saroa run --json`` prints; ``frames``: the bus frames seen (time, COB-ID,
+    data), not printed."""
 
     data: dict[str, Any]
+    frames: list[tuple[float, int, bytes]] | None = None
 
     @property
     def ok(self) -> bool:
@@ -201,7 +270,10 @@ def prepare(
 
 
 def prepare_default_move(
-    ctx: PlanningContext, *, rate_hz: float = 250.0, tip_speed_max_mm_s: float = 20.0
+    ctx: PlanningContext,
+    *,
+    rate_hz: float = CONTROL_RATE_HZ,
+    tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S,
 ) -> Trajectory:
     """The scene's default move (``default_start_mm`` to ``default_goal_mm``), planned in
     joint space (seed 0) and timed at ``rate_hz``; raises :class:`BadInput` as
@@ -219,33 +291,47 @@ def prepare_default_move(
     return traj
 
 
+def trajectory_setpoints_after_frames(
+    frames: list[tuple[float, int, bytes]],
+    trip_sync_index: int,
+    node_ids: tuple[int, ...],
+    allowed_counts: list[set[int]],
+) -> int:
+    """RPDO targets on the wire after the trip cycle's SYNC (index ``trip_sync_index``,
+    0-based, counted in ``frames``' order) that are neither the held target nor a stop-ramp
+    setpoint (``allowed_counts`` per joint): setpoints of the interrupted trajectory, counted
+    per frame. Frame order, not receive time, locates the trip."""
+    cob_to_joint = {cia402.rpdo1_cob_id(n): j for j, n in enumerate(node_ids)}
+    n = 0
+    syncs = 0
+    for _, cob, data in frames:
+        if cob == cia402.SYNC_COB_ID:
+            syncs += 1
+        elif syncs > trip_sync_index and cob in cob_to_joint and len(data) >= 4:
+            counts = int.from_bytes(data[:4], "little", signed=True)
+            if counts not in allowed_counts[cob_to_joint[cob]]:
+                n += 1
+    return n
+
+
 def trajectory_setpoints_after(
     rig: ArmRig,
     trip_t_s: float,
     allowed_counts: list[set[int]],
     trip_sync_index: int | None = None,
 ) -> int:
-    """RPDO targets seen on the bus after the trip that are neither the held target nor a
-    stop-ramp setpoint: setpoints of the interrupted trajectory (counted per frame).
+    """:func:`trajectory_setpoints_after_frames` on the rig's sniffer (the in-process rig).
 
-    With ``trip_sync_index`` the trip is located by frame order (the RPDOs that follow the
-    trip cycle's SYNC on the wire), which does not depend on when the sniffer's thread read
-    the frames; otherwise by the sniffer's receive time, which can over-count under load.
+    Without ``trip_sync_index`` the trip is located by the sniffer's receive time, which can
+    over-count under load.
     """
     if rig.sniffer is None:
         return -1
-    cob_to_joint = {cia402.rpdo1_cob_id(n): j for j, n in enumerate(rig.config.node_ids)}
-    n = 0
     if trip_sync_index is not None:
-        syncs = 0
-        for _, cob, data in list(rig.sniffer.frames):
-            if cob == cia402.SYNC_COB_ID:
-                syncs += 1
-            elif syncs > trip_sync_index and cob in cob_to_joint and len(data) >= 4:
-                counts = int.from_bytes(data[:4], "little", signed=True)
-                if counts not in allowed_counts[cob_to_joint[cob]]:
-                    n += 1
-        return n
+        return trajectory_setpoints_after_frames(
+            list(rig.sniffer.frames), trip_sync_index, tuple(rig.config.node_ids), allowed_counts
+        )
+    n = 0
     for j, node in enumerate(rig.config.node_ids):
         for _, counts in rig.sniffer.rpdo_targets_counts(node, since_s=trip_t_s):
             if counts not in allowed_counts[j]:
@@ -312,17 +398,24 @@ def run(
     *,
     planner: str = "joint",
     seed: int = 0,
-    rate_hz: float = 250.0,
-    tip_speed_max_mm_s: float = 20.0,
+    rate_hz: float = CONTROL_RATE_HZ,
+    tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S,
     inject: Fault | None = None,
     inject_at_s: float = 1.0,
     interface: str = "virtual",
     channel: str | None = None,
+    scene_arg: str | None = None,
+    run_dir: str | None = None,
+    realtime: bool = True,
 ) -> RunReport:
-    """The whole ``saroa run``; raises :class:`BadInput` for requests that cannot start.
+    """The whole ``saroa run`` through the control process; raises :class:`BadInput` for
+    requests that cannot start, ``RuntimeError`` when the control process or the drives
+    cannot (one line, for ``saroa run``'s exit code 1).
 
-    On ``interface="virtual"`` the simulated arm runs in this process; on any other
-    interface the arm (real, or ``saroa sim-arm``) must already be on ``channel``.
+    ``interface``: ``"virtual"`` or ``"unixcan"`` (the embedded default: the simulated arm
+    in its own process), else a python-can interface whose ``channel`` has the arm on it.
+    ``scene_arg``: the scene as the control process loads it (default: ``ctx``'s name).
+    ``run_dir``: where the control process's sockets live (default: a fresh temporary one).
     """
     # the organ-bound row bends a trajectory toward an organ; timing it at half speed and
     # acceleration (velocity scaling also scales the tip-speed limit) leaves room for the
@@ -339,132 +432,289 @@ def run(
         velocity_scaling=slow,
         acceleration_scaling=slow,
     )
+    return run_prepared(
+        ctx,
+        plan,
+        traj,
+        tip_speed_max_mm_s=tip_speed_max_mm_s,
+        inject=inject,
+        inject_at_s=inject_at_s,
+        interface=interface,
+        channel=channel,
+        scene_arg=scene_arg,
+        run_dir=run_dir,
+        realtime=realtime,
+    )
+
+
+def run_prepared(
+    ctx: PlanningContext,
+    plan: Any,
+    traj: Trajectory,
+    *,
+    tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S,
+    inject: Fault | None = None,
+    inject_at_s: float = 1.0,
+    interface: str = "virtual",
+    channel: str | None = None,
+    scene_arg: str | None = None,
+    run_dir: str | None = None,
+    realtime: bool = True,
+) -> RunReport:
+    """:func:`run` for a planned and timed trajectory (``plan``: its ``PlanReport``)."""
+    rate_hz = 1.0 / traj.control_period_s
+    from drivers.canopen_driver import CanopenConfig
+    from safety.config import following_error_timeout_ms
+    from service.control.client import ProcessArmControl
+
+    embedded = interface in ("virtual", "unixcan")
     try:
-        rig = open_rig(
-            ctx.robot,
-            rate_hz=rate_hz,
-            q0_rad=traj.q_rad[0],
-            interface=interface,
-            channel=channel,
-            simulated_arm=interface == "virtual",
+        bus_cfg = CanopenConfig(
+            sync_period_s=1.0 / rate_hz,
+            following_error_timeout_ms=following_error_timeout_ms(1.0 / rate_hz),
         )
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
+    made_dir = run_dir is None
+    rdir = tempfile.mkdtemp(prefix="saroa-run-") if run_dir is None else run_dir
+    cfg = ControlConfig(
+        run_dir=rdir,
+        monitor=MonitorSpec(scene_arg or ctx.scene.name, tip_speed_max_mm_s),
+        rate_hz=rate_hz,
+        interface="unixcan" if embedded else interface,
+        channel=None if embedded else channel,
+        simulated_arm=embedded,
+        q0_rad=tuple(float(v) for v in traj.q_rad[0]),
+        realtime=realtime,
+    )
+    sniffer: BusSniffer | None = None
+    arm = ProcessArmControl(cfg)
     try:
-        with gc_frozen():  # from the first SYNC on: no full collection may pause the cycle
-            return _run_on(rig, ctx, plan, traj, inject, inject_at_s, tip_speed_max_mm_s)
+        if not embedded:
+            from drivers.base import open_bus
+
+            sniffer = BusSniffer(open_bus(interface, channel or "vcan0"))
+            sniffer.start()
+        res = arm.start()
+        if not res.ok:
+            raise RuntimeError(res.reason)
+        return _run_on_control(
+            arm, ctx, plan, traj, inject, inject_at_s, tip_speed_max_mm_s, bus_cfg, sniffer
+        )
     finally:
-        rig.close()
+        arm.close()
+        if sniffer is not None:
+            sniffer.stop()
+        if made_dir:
+            shutil.rmtree(rdir, ignore_errors=True)
 
 
-def _run_on(
-    rig: ArmRig,
+SEGMENT_ID = "run-1"
+
+
+def _wait_status(
+    arm: ArmControl, ok: Callable[[ControlStatus], bool], timeout_s: float
+) -> ControlStatus:
+    t_end = time.monotonic() + timeout_s
+    st = arm.status()
+    while time.monotonic() < t_end and not ok(st):
+        time.sleep(0.01)
+        st = arm.status()
+    return st
+
+
+def _run_on_control(
+    arm: ArmControl,
     ctx: PlanningContext,
     plan: Any,
     traj: Trajectory,
     inject: Fault | None,
     inject_at_s: float,
     tip_speed_max_mm_s: float,
+    bus_cfg: Any,
+    sniffer: BusSniffer | None,
 ) -> RunReport:
-    shell = SafetyShell.for_context(ctx, traj.control_period_s, tip_speed_max_mm_s)
-    rig.driver.start()
-    rig.driver.enable()
-    wait_for_feedback(rig)
-    measured = rig.driver.read_state()
-    pre = shell.preflight(traj, measured.q_rad, time.monotonic())
+    period = traj.control_period_s
+    en = arm.enable()
+    if not en.ok:
+        raise RuntimeError(f"enable: {en.reason}")
+    st = _wait_status(arm, lambda s: s.feedback_ok and s.qd_known and not s.drive_fault, 2.0)
+    limits = production_limits(period, tip_speed_max_mm_s)
+    pre = checks.preflight(traj, ctx.kin, ctx.scene, limits, st.measured_q_rad, time.monotonic())
     base: dict[str, Any] = {
         "scene": ctx.scene.name,
         "planner": plan.result.planner,
         "planning_time_s": plan.planning_time_s,
-        "rate_hz": 1.0 / traj.control_period_s,
-        "bus_load": rig.config.bus_load.describe(),
-        "sync_source": rig.driver.sync_source.description,
-        "preflight": shell.preflight_json(pre),
+        "rate_hz": 1.0 / period,
+        "bus_load": bus_cfg.bus_load.describe(),
+        "sync_source": st.sync_source,
+        "control_process": {"pid": st.pid, "realtime": st.realtime.to_json()},
+        "preflight": SafetyShell.preflight_json(pre),
     }
     if not pre.ok:
         base.update(status="rejected", reason=pre.reason)
+        return RunReport(base, _frames(arm, sniffer))
+    rr = arm.reset()
+    if not rr.ok:
+        base.update(status="rejected", reason=f"safety monitor not reset: {rr.reason}")
         return RunReport(base)
-    reset = shell.reset(rig.driver.read_state(), rig.driver.drive_status(), time.monotonic())
-    if not reset.ok:
-        base.update(status="rejected", reason=f"safety monitor not reset: {reset.reason}")
-        return RunReport(base)
-    injector = None
-    q_stream = None
-    if inject is not None:
-        injector = Injector(
-            inject, inject_at_s, rig, ctx.kin, ctx.scene, traj.q_rad, traj.control_period_s
-        )
+    q_stream = traj.q_rad
+    qd_stream: FloatArray | None = traj.qd_rad_s
+    injected_cycle: int | None = None
+    if inject in (Fault.NAN_SETPOINT, Fault.ORGAN_SETPOINT):
+        assert inject is not None
+        injector = Injector(inject, inject_at_s, None, ctx.kin, ctx.scene, traj.q_rad, period)
         q_stream = injector.mutate_trajectory()
-    result = execute_on_rig(
-        rig, shell, traj, on_cycle=injector.on_cycle if injector else None, q_stream=q_stream
-    )
-    summary = result.summary(traj.q_rad)
-    trip_t = None
-    if result.trip_cycle is not None:
-        trip_t = float(result.log.t_cycle_s[min(result.trip_cycle, result.log.n - 1)])
-    # let the arm come to rest, then read its final velocities
-    if injector is not None:
-        injector.heal()
-    final = settle(rig, 2.0)
-    counts = rig.sniffer.counts() if rig.sniffer is not None else {}
+        qd_stream = np.gradient(q_stream, period, axis=0) if q_stream.shape[0] > 1 else None
+        injected_cycle = injector.injected_cycle
+    qdd = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+    arm.telemetry()  # the idle slots before the start
+    r = arm.start_segment(SegmentSpec(SEGMENT_ID, q_stream, qdd, period, qd_stream))
+    if not r.ok:
+        base.update(
+            status="rejected",
+            reason=f"control process refused the trajectory: {r.reason}",
+            trajectory_setpoints_sent=0,
+            injected=None if inject is None else inject.value,
+        )
+        return RunReport(base)
+    ev, tel, t_inj = _stream(arm, traj.duration_s, inject, inject_at_s)
+    if t_inj is not None:
+        mine = (tel.segment_id == SEGMENT_ID) & (tel.t_s <= t_inj)
+        injected_cycle = int(tel.cycle[mine].max()) if mine.any() else 0
+    sim = arm.sim
+    nodes = tuple(bus_cfg.node_ids)
+    if inject in DRIVE_FAULTS and sim is not None:
+        heal_drive_faults(sim, nodes)
+    _wait_status(arm, lambda s: s.at_rest, 2.0)
+    time.sleep(0.05)
+    final = arm.status()
+    frames = sim.frames() if sim is not None else list(sniffer.frames) if sniffer else []
+    counts = count_frames(frames)
     sim_drives = []
-    if rig.sim is not None:
-        for node in rig.config.node_ids:
-            drv = rig.sim.drive(node)
+    if sim is not None:
+        for node in sim.report()["nodes"]:
             sim_drives.append(
                 {
-                    "node_id": node,
-                    "state": drv.state.value,
-                    "host_heartbeat_lost": bool(drv.host_heartbeat_lost),
-                    "emcy_codes": [f"0x{e.error_code:04X}" for e in drv.emcy_sent],
+                    "node_id": node["node_id"],
+                    "state": node["state"],
+                    "host_heartbeat_lost": bool(node["host_heartbeat_lost"]),
+                    "emcy_codes": list(node["emcy_codes"]),
                 }
             )
-    status = result.outcome.value
+    summary = ev.summary or {}
+    mine = tel.segment_id == SEGMENT_ID
     data: dict[str, Any] = {
         **base,
-        "status": status,
-        "reason": result.reason,
-        "planned_duration_s": summary["planned_duration_s"],
-        "achieved_duration_s": summary["achieved_duration_s"],
-        "tracking_error_max_rad": summary["tracking_error_max_rad"],
-        "tracking_error_rms_rad": summary["tracking_error_rms_rad"],
-        "period_jitter_s": summary["period_jitter_s"],
-        "late_cycles": summary["late_cycles"],
-        "cycles_skipped": summary["cycles_skipped"],
-        "frames_sent": counts.get("sync", 0) + counts.get("rpdo", 0) + counts.get("other", 0),
-        "frames_received": counts.get("tpdo", 0)
-        + counts.get("heartbeat", 0)
-        + counts.get("emcy", 0),
+        "status": ev.outcome.value if ev.outcome is not None else "failed",
+        "reason": ev.reason,
+        "planned_duration_s": summary.get("planned_duration_s"),
+        "achieved_duration_s": summary.get("achieved_duration_s"),
+        "tracking_error_max_rad": summary.get("tracking_error_max_rad"),
+        "tracking_error_rms_rad": summary.get("tracking_error_rms_rad"),
+        "period_jitter_s": summary.get("period_jitter_s"),
+        "late_cycles": summary.get("late_cycles"),
+        "cycles_skipped": summary.get("cycles_skipped"),
+        "frames_sent": counts["sync"] + counts["rpdo"] + counts["other"],
+        "frames_received": counts["tpdo"] + counts["heartbeat"] + counts["emcy"],
         "frames": counts,
-        "safety_event": shell.first_trip_json(),
-        "safety_findings": [e.to_json() for e in shell.first_trip_findings()],
+        "safety_event": ev.trip,
+        "safety_findings": list(ev.findings),
         "injected": None if inject is None else inject.value,
         "inject_at_s": None if inject is None else inject_at_s,
         "cycles_to_reaction": None,
-        "trip_cycle": result.trip_cycle,
-        "injected_cycle": None if injector is None else injector.injected_cycle,
+        "trip_cycle": ev.trip_cycle,
+        "injected_cycle": injected_cycle,
         "trajectory_setpoints_after_trip": 0,
-        "stop_ramp_setpoints": result.stop_ramp_setpoints,
-        "final_joint_velocities_rad_s": [float(v) for v in final.qd_rad_s],
-        "final_joint_positions_rad": [float(v) for v in final.q_rad],
+        "stop_ramp_setpoints": summary.get("stop_ramp_setpoints", 0),
+        "telemetry": {"cycles": int(np.sum(mine)), "dropped": tel.dropped, "torn": tel.torn},
+        "final_joint_velocities_rad_s": [float(v) for v in final.measured_qd_rad_s],
+        "final_joint_positions_rad": [float(v) for v in final.measured_q_rad],
         "sim_drives": sim_drives,
     }
-    injected = injector.injected_cycle if injector is not None else None
-    if injected is not None and result.trip_cycle is not None:
-        data["cycles_to_reaction"] = int(result.trip_cycle - injected)
-    if trip_t is not None:
-        allowed = shell.allowed_after_trip_counts(rig.config, result)
-        trip_sync = (
-            result.first_sync_index + result.trip_cycle
-            if result.first_sync_index is not None and result.trip_cycle is not None
-            else None
+    if injected_cycle is not None and ev.trip_cycle is not None:
+        data["cycles_to_reaction"] = int(ev.trip_cycle - injected_cycle)
+    if ev.trip_cycle is not None and ev.first_sync_index is not None:
+        allowed = allowed_after_trip_counts(tel, ev.trip_cycle, bus_cfg)
+        data["trajectory_setpoints_after_trip"] = trajectory_setpoints_after_frames(
+            frames, ev.first_sync_index + ev.trip_cycle, nodes, allowed
         )
-        data["trajectory_setpoints_after_trip"] = trajectory_setpoints_after(
-            rig, trip_t, allowed, trip_sync
-        )
-    if result.outcome is Outcome.SUCCEEDED:
-        data["status"] = "succeeded"
-    return RunReport(data)
+    return RunReport(data, frames)
+
+
+def _frames(arm: ArmControl, sniffer: BusSniffer | None) -> list[tuple[float, int, bytes]]:
+    if arm.sim is not None:
+        return arm.sim.frames()
+    return list(sniffer.frames) if sniffer is not None else []
+
+
+def _stream(
+    arm: ArmControl, duration_s: float, inject: Fault | None, inject_at_s: float
+) -> tuple[ControlEvent, TelemetryBatch, float | None]:
+    """Wait for the segment's end, draining telemetry, and apply a drive or host fault
+    ``inject_at_s`` after its first cycle. (its end event, every slot, the injection time)"""
+    from service.control.ring import concat_batches
+
+    batches: list[TelemetryBatch] = []
+    t0: float | None = None
+    t_inj: float | None = None
+    due = inject in DRIVE_FAULTS or inject is Fault.HOST_STALL
+    deadline = time.monotonic() + duration_s + 15.0
+    ev: ControlEvent | None = None
+    while ev is None:
+        b = arm.telemetry()
+        batches.append(b)
+        if t0 is None:
+            mine = b.segment_id == SEGMENT_ID
+            if mine.any():
+                t0 = float(b.t_s[mine][0])
+        if due and t_inj is None and t0 is not None and time.monotonic() >= t0 + inject_at_s:
+            t_inj = _apply(arm, inject)
+        for e in arm.events():
+            if e.kind is EventKind.SEGMENT_ENDED and e.segment_id == SEGMENT_ID:
+                ev = e
+        if ev is None and time.monotonic() > deadline:
+            arm.quick_stop("saroa run: the execution timed out")
+            deadline = time.monotonic() + 5.0
+            due = False
+        time.sleep(0.002)
+    batches.append(arm.telemetry())
+    return ev, concat_batches(batches), t_inj
+
+
+def _apply(arm: ArmControl, fault: Fault | None) -> float:
+    """Apply a drive or host fault now; when it took effect (``time.monotonic()``)."""
+    if fault is Fault.HOST_STALL:
+        pid = arm.status().pid
+        t = time.monotonic()
+        os.kill(pid, signal.SIGSTOP)  # the whole control process stops: no SYNC, no heartbeat
+        try:
+            time.sleep(HOST_STALL_S)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        return t
+    sim = arm.sim
+    if fault is not None and sim is not None:
+        apply_drive_fault(sim, fault, (1, 2, 3, 4, 5))
+        return sim.last_applied_t_s  # the arm's own time: not this process's scheduling
+    return time.monotonic()
+
+
+def allowed_after_trip_counts(tel: TelemetryBatch, trip_cycle: int, bus_cfg: Any) -> list[set[int]]:
+    """Per joint, the RPDO targets that may legitimately appear after a trip: the held
+    last trajectory setpoint and every stop-ramp setpoint (encoder counts), from the
+    segment's telemetry."""
+    mine = tel.segment_id == SEGMENT_ID
+    cyc, kind, sp = tel.cycle[mine], tel.kind[mine], tel.setpoint_rad[mine]
+    rows = [int(i) for i in np.flatnonzero((kind == KIND_TRAJECTORY) & (cyc <= trip_cycle))[-1:]]
+    rows += [int(i) for i in np.flatnonzero(kind == KIND_RAMP)]
+    out: list[set[int]] = [set() for _ in range(5)]
+    for i in rows:
+        for j in range(5):
+            v = float(sp[i, j])
+            if math.isfinite(v):
+                out[j].add(bus_cfg.scales[j].rad_to_counts(v, quantity="setpoint"))
+    return out
 
 
 def wait_for_feedback(rig: ArmRig, timeout_s: float = 2.0) -> None:

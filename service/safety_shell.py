@@ -14,22 +14,19 @@ import collections
 import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivers.base import DriveStatus, MeasuredState
-from drivers.canopen_driver import CanopenConfig
 from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
-from planning.timing import Trajectory
 from safety import checks
 from safety.config import SafetyLimits, production_limits
 from safety.events import SafetyEvent, Severity
 from safety.monitor import Action, MonitorInputs, ResetResult, SafetyMonitor, Verdict
 from safety.stop_ramp import StopRamp, controlled_stop
-from service.planning_job import PlanningContext
 from service.streamer import (
     KIND_RAMP,
     KIND_TRAJECTORY,
@@ -37,6 +34,11 @@ from service.streamer import (
     GuardAction,
     GuardDecision,
 )
+
+if TYPE_CHECKING:  # the control process loads neither the timing (scipy) nor the planner
+    from drivers.canopen_driver import CanopenConfig
+    from planning.timing import Trajectory
+    from service.planning_job import PlanningContext
 
 FloatArray = NDArray[np.float64]
 

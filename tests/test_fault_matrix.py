@@ -1,7 +1,12 @@
-"""The fault-injection matrix on the virtual bus: each row runs the whole ``saroa run`` path
-(plan, time, preflight, stream through the safety shell to the simulated arm) and checks the
-reaction, the cycles until it, that nothing of the interrupted trajectory reached the bus
-after the trip (counted on the bus by a sniffer), and that the arm ends at rest.
+"""The fault-injection matrix on the embedded default: each row runs the whole ``saroa run``
+path (plan, time, preflight, stream through the control process, at real-time priority, to
+the simulated arm in its own process on the unixcan bus) and checks the reaction, the
+cycles until it, that nothing of the interrupted trajectory reached the bus after the trip
+(counted on the wire as the simulated arm saw it), and that the arm ends at rest.
+
+Each row runs once: the loop no longer shares an interpreter with the simulated drives or
+the test, so a host-timing stop is a failure here, not the load (the rerun rule that this
+file had for such stops is gone).
 """
 
 from __future__ import annotations
@@ -11,10 +16,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from drivers.cia402 import PositionScale, rpdo1_cob_id
 from planning.timing import preload
-from service.arm_rig import open_rig
 from service.planning_job import PlanningContext
-from service.run_job import Fault, Injector, _run_on, prepare, run
+from service.run_job import Fault, Injector, prepare, run, run_prepared
 
 preload()
 
@@ -25,7 +30,6 @@ GOAL = np.asarray(CTX.scene.export()["default_goal_mm"], dtype=float)
 # row: fault -> (acceptable first-trip checks, severity, max cycles from injection)
 ROWS = {
     Fault.EMCY: ({"emcy", "drive_fault"}, "HARD", 3),
-    Fault.NAN_SETPOINT: ({"non_finite"}, "HARD", 1),
     Fault.DROP_FEEDBACK: ({"feedback_age"}, "HARD", 15),
     Fault.DELAY_FEEDBACK: ({"feedback_age"}, "HARD", 15),
     Fault.HEARTBEAT_LOSS: ({"heartbeat"}, "HARD", 70),
@@ -36,34 +40,14 @@ ROWS = {
 }
 
 
-# what a stalled host trips on (a shared 2-core machine can pause the process for 100 ms)
-HOST_TIMING = {"deadline", "feedback_age"}
-
-
 def run_row(fault: Fault, at_s: float) -> dict:  # type: ignore[type-arg]
-    """Run one row. A run that did not test the fault is run again, at most twice: its trip
-    came before the fault was injected, or it was a host-timing trip (a late cycle, stale
-    feedback) that the row does not expect, i.e. the host stalled first. Every assertion
-    then holds for the run that did."""
-    for _ in range(3):
-        d = run(CTX, START, GOAL, inject=fault, inject_at_s=at_s).data
-        inj, trip = d.get("injected_cycle"), d.get("trip_cycle")
-        ev = d.get("safety_event") or {}
-        expected = ROWS[fault][0] if fault in ROWS else {"organ_clearance"}
-        stalled = ev.get("check") in HOST_TIMING - expected
-        if inj is not None and (trip is None or trip >= inj) and not stalled:
-            return d
-    return d
+    """Run one row, once."""
+    return run(CTX, START, GOAL, inject=fault, inject_at_s=at_s).data
 
 
 def run_clean(**kwargs: float) -> dict:  # type: ignore[type-arg]
-    """A run with no fault. One stopped by a host-timing trip (the shared machine stalled the
-    process) is run again, at most twice; any other outcome is the result."""
-    for _ in range(3):
-        d = run(CTX, START, GOAL, **kwargs).data  # type: ignore[arg-type]
-        if (d.get("safety_event") or {}).get("check") not in HOST_TIMING:
-            break
-    return d
+    """A run with no fault, once."""
+    return run(CTX, START, GOAL, **kwargs).data  # type: ignore[arg-type]
 
 
 def _assert_ended_at_rest(d: dict) -> None:
@@ -80,6 +64,8 @@ def test_clean_run_succeeds_and_sends_every_setpoint() -> None:
     assert abs(d["achieved_duration_s"] - d["planned_duration_s"]) < 0.5
     assert max(d["tracking_error_max_rad"]) < 0.02  # within the drives' following window
     assert d["frames"]["rpdo"] >= 5 * d["planned_duration_s"] * 250 * 0.99
+    assert d["telemetry"]["dropped"] == 0 and d["telemetry"]["torn"] == 0
+    assert d["telemetry"]["cycles"] >= d["planned_duration_s"] * 250
     _assert_ended_at_rest(d)
 
 
@@ -134,23 +120,26 @@ def test_organ_bound_setpoint_is_blocked_at_the_first_violating_sample() -> None
     _assert_ended_at_rest(d)
 
 
+def test_nan_setpoint_never_reaches_the_loop() -> None:
+    """A stream with NaN from sample k on is refused by the control process before its first
+    setpoint (it used to be caught by the per-cycle check in cycle k): nothing moves."""
+    d = run_row(Fault.NAN_SETPOINT, 1.5)
+    assert d["status"] == "rejected", d
+    k = round(1.5 / 0.004)
+    assert f"q_rad[{k}, 1] = nan is not finite" in d["reason"], d["reason"]
+    assert d["trajectory_setpoints_sent"] == 0
+
+
 def test_preflight_rejects_a_trajectory_over_a_limit_and_sends_nothing() -> None:
-    _, traj = prepare(
+    plan, traj = prepare(
         CTX, START, GOAL, planner="joint", seed=0, rate_hz=250.0, tip_speed_max_mm_s=20.0
     )
     q = np.array(traj.q_rad)
     k = q.shape[0] // 2
     q[k : k + 50, 1] = np.radians(91.0)  # q2 over its 90 deg limit for 0.2 s
     bad = dataclasses.replace(traj, q_rad=q)
-    rig = open_rig(CTX.robot, rate_hz=250.0, q0_rad=traj.q_rad[0])
-    try:
-        plan = type(
-            "P", (), {"result": type("R", (), {"planner": "joint"})(), "planning_time_s": 0.0}
-        )()
-        d = _run_on(rig, CTX, plan, bad, None, 0.0, 20.0).data
-        rpdo_targets = rig.sniffer.rpdo_targets_counts(rig.config.node_ids[1])
-    finally:
-        rig.close()
+    rep = run_prepared(CTX, plan, bad)
+    d = rep.data
     assert d["status"] == "rejected" and d["reason"]
     assert not d["preflight"]["ok"]
     pos = [e for e in d["preflight"]["events"] if e["check"] == "joint_position"]
@@ -159,9 +148,11 @@ def test_preflight_rejects_a_trajectory_over_a_limit_and_sends_nothing() -> None
     # the event's time is the first violating sample's (trajectory time k T after t0)
     t_first = min(e["t_s"] for e in pos)
     assert t_first > 0
-    # nothing but the held start position went out for q2
-    start_counts = rig.config.scales[1].rad_to_counts(float(traj.q_rad[0, 1]), quantity="q2")
-    targets = [c for _, c in rpdo_targets]
+    # nothing but the held start position went out for q2 (on the wire, as the arm saw it)
+    assert rep.frames is not None
+    start_counts = PositionScale().rad_to_counts(float(traj.q_rad[0, 1]), quantity="q2")
+    cob = rpdo1_cob_id(2)
+    targets = [int.from_bytes(dt[:4], "little", signed=True) for _, c, dt in rep.frames if c == cob]
     first = targets.index(start_counts)  # before enable the drives are disabled (target 0)
     assert set(targets[:first]) <= {0}
     assert set(targets[first:]) == {start_counts}

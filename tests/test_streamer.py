@@ -75,7 +75,7 @@ class FakeDriver(ArmDriver):
     def disable(self, *, timeout_s: float = 1.0) -> CommandResult:
         return CommandResult(CommandStatus.OK, "disabled")
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, *, hold: bool = False) -> None:
         pass
 
 

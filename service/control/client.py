@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -81,6 +82,7 @@ class SimHandleClient(SimArmHandle):
         self._lock = threading.Lock()
         self._sock: socket.socket | None = None
         self._file: Any = None
+        self._last_t_s = float("nan")
 
     def _call(self, op: str, **args: Any) -> Any:
         with self._lock:
@@ -104,7 +106,14 @@ class SimHandleClient(SimArmHandle):
                         raise ConnectionError(f"simulated arm handle {self.path}: {exc}") from exc
         if not reply.get("ok"):
             raise ValueError(str(reply.get("error")))
+        t = reply.get("t_s")
+        if isinstance(t, int | float):
+            self._last_t_s = float(t)
         return reply.get("value")
+
+    @property
+    def last_applied_t_s(self) -> float:
+        return self._last_t_s
 
     def _close_locked(self) -> None:
         with contextlib.suppress(OSError):
@@ -337,6 +346,7 @@ class ProcessArmControl(ArmControl):
                         return res
             q0 = ",".join(repr(float(v)) for v in c.q0_rad) if c.q0_rad is not None else None
             cmd = [
+                *_rt_prefix(c.realtime, c.rt_priority),
                 sys.executable,
                 "-m",
                 "service.control",
@@ -402,7 +412,9 @@ class ProcessArmControl(ArmControl):
     def _spawn_sim(self, channel: str, env: dict[str, str], log: Any) -> ControlResult:
         c = self.config
         q0 = c.q0_rad if c.q0_rad is not None else (0.0,) * 5
+        sim_prio = min(c.rt_priority + SIM_RT_PRIORITY_OFFSET, 98)
         cmd = [
+            *_rt_prefix(c.realtime, sim_prio),
             sys.executable,
             "-m",
             "drivers.sim_arm",
@@ -430,7 +442,7 @@ class ProcessArmControl(ArmControl):
         if c.robot_file is not None:
             cmd += ["--robot", c.robot_file]
         if c.realtime:
-            cmd += ["--rt-priority", str(min(c.rt_priority + SIM_RT_PRIORITY_OFFSET, 98))]
+            cmd += ["--rt-priority", str(sim_prio)]
         p = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
@@ -698,6 +710,17 @@ class ProcessArmControl(ArmControl):
         t_end = time.monotonic() + timeout_s
         while (self.cdir / INFO_FILE).exists() and time.monotonic() < t_end:
             time.sleep(0.05)
+
+
+def _rt_prefix(realtime: bool, priority: int) -> list[str]:
+    """``chrt -f PRIORITY`` when real time is asked for and allowed (root): the child runs at
+    FIFO from its first instruction, imports included (on a loaded 2-core machine its start
+    then takes its CPU time, not 5-10x that). Elsewhere the child applies, or reports the
+    fallback of, the policy itself (:mod:`service.control.realtime`)."""
+    chrt = shutil.which("chrt")
+    if not realtime or chrt is None or not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return []
+    return [chrt, "-f", str(priority)]
 
 
 def _read_ready(p: subprocess.Popen[bytes], timeout_s: float) -> dict[str, Any]:

@@ -300,10 +300,14 @@ class ControlCore:
         try:
             with self._lock:
                 seg = self._segment
+                shell = seg.shell if seg is not None else self._shell
+                # the cycle's time was read before this lock; a reset in the command thread
+                # may have stepped the monitor since: never step it backwards in time
+                now = max(now_s, shell.monitor.last_t_s)
                 if seg is not None:
-                    self._segment_cycle(seg, now_s)
+                    self._segment_cycle(seg, now)
                 else:
-                    self._idle_cycle(now_s)
+                    self._idle_cycle(now)
                 self._note_trips(seg)
         except Exception:
             self.cycle_errors += 1
@@ -889,6 +893,7 @@ class ControlCore:
             "telemetry_dropped": self.ring.dropped if self.ring is not None else 0,
             "control_period_s": self.period_s,
             "quick_stops": self._quick_stops,
+            "sync_source": self.driver.sync_description,
         }
 
 

@@ -362,6 +362,8 @@ class ControlStatus:
     pid: int
     link_orphaned_s: float = 0.0
     quick_stops: int = 0
+    sync_source: str = ""
+    """Who sends SYNC, at what period (``thread SYNC every 4 ms``, ``kernel BCM SYNC ...``)."""
 
 
 class EventKind(enum.Enum):
@@ -521,6 +523,12 @@ class SimArmHandle(ABC):
     @abstractmethod
     def clear_frames(self) -> None:
         """Forget the frames seen so far."""
+
+    @property
+    @abstractmethod
+    def last_applied_t_s(self) -> float:
+        """When the latest call took effect in the simulated arm (its ``time.monotonic()``;
+        NaN before any): the injection time of a fault, to the cycle."""
 
 
 class ArmControl(ABC):

@@ -263,6 +263,7 @@ def status_from_json(
         pid=pid,
         link_orphaned_s=orphaned_s,
         quick_stops=int(d.get("quick_stops", 0)),
+        sync_source=str(d.get("sync_source", "")),
     )
 
 

@@ -282,3 +282,26 @@ def batch_from_slots(data: NDArray[np.void], *, dropped: int = 0, torn: int = 0)
 
 def empty_batch() -> TelemetryBatch:
     return batch_from_slots(np.zeros(0, dtype=SLOT_DTYPE))
+
+
+def concat_batches(batches: list[TelemetryBatch]) -> TelemetryBatch:
+    """Several drains as one batch, in order (``dropped`` and ``torn`` add up)."""
+    if not batches:
+        return empty_batch()
+    cat = np.concatenate
+    return TelemetryBatch(
+        t_s=cat([b.t_s for b in batches]),
+        segment_id=cat([b.segment_id for b in batches]).astype(np.str_),
+        cycle=cat([b.cycle for b in batches]),
+        sync_index=cat([b.sync_index for b in batches]),
+        kind=cat([b.kind for b in batches]),
+        setpoint_rad=cat([b.setpoint_rad for b in batches]).reshape(-1, 5),
+        measured_rad=cat([b.measured_rad for b in batches]).reshape(-1, 5),
+        measured_qd_rad_s=cat([b.measured_qd_rad_s for b in batches]).reshape(-1, 5),
+        pivot_error_mm=cat([b.pivot_error_mm for b in batches]),
+        clearance_mm=cat([b.clearance_mm for b in batches]),
+        lateness_s=cat([b.lateness_s for b in batches]),
+        severity=cat([b.severity for b in batches]),
+        dropped=sum(b.dropped for b in batches),
+        torn=sum(b.torn for b in batches),
+    )
