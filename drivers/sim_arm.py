@@ -62,6 +62,9 @@ DEFAULT_QD_MAX_RAD_S: tuple[float, ...] = tuple(np.radians([20.0, 20.0, 20.0, 30
 DEFAULT_QDD_MAX_RAD_S2: tuple[float, ...] = tuple(np.radians([40.0, 40.0, 40.0, 60.0, 60.0]))
 """Saroa acceleration limits, rad/s^2."""
 
+IDLE_POLL_S = 0.002
+"""The arm's thread ticks (SYNC-loss and heartbeat timing) at least this often when no frame
+comes; frames wake it at once."""
 ACTUATOR_SPEED_FACTOR = 2.0
 """The motor's top speed as a multiple of the joint's velocity limit: bounds the lag stage, so
 a jump in the loop (an encoder slip) is corrected at a finite speed, as on a real axis."""
@@ -832,7 +835,8 @@ class SimArm:
         self._thread.start()
 
     def _run(self) -> None:
-        timeout_s: float = 0.001
+        idle_s = IDLE_POLL_S
+        timeout_s: float = idle_s
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=timeout_s)
@@ -845,7 +849,7 @@ class SimArm:
                 self.handle(msg)
                 timeout_s = 0.0  # drain what queued up before judging time (SYNC loss)
                 continue
-            timeout_s = 0.001
+            timeout_s = idle_s
             self.tick()
 
     def stop(self) -> None:

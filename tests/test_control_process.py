@@ -35,6 +35,19 @@ from service.control.server import CMD_SOCKET, control_dir
 from service.planning_job import PlanningContext
 
 CTX = PlanningContext.open("bladder")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_control_process_outlives_the_module() -> Iterator[None]:
+    """A test that fails before ``close()`` must not leave a control process and a simulated
+    arm running at real-time priority (the dead-service tests' own processes are closed by
+    their takeover)."""
+    yield
+    from service.control.client import stop_spawned
+
+    stop_spawned()
+
+
 PERIOD_S = 0.004
 HOME_TIP_MM = np.array([810.0, 0.0, -360.0])
 AWAY_TIP_MM = np.array([760.0, 50.0, -345.0])

@@ -12,6 +12,7 @@ file had for such stops is gone).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -24,6 +25,19 @@ from service.run_job import Fault, Injector, prepare, run, run_prepared
 preload()
 
 CTX = PlanningContext.open("bladder")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_control_process_outlives_the_module() -> Iterator[None]:
+    """A test that fails before ``close()`` must not leave a control process and a simulated
+    arm running at real-time priority (the dead-service tests' own processes are closed by
+    their takeover)."""
+    yield
+    from service.control.client import stop_spawned
+
+    stop_spawned()
+
+
 START = np.asarray(CTX.scene.export()["default_start_mm"], dtype=float)
 GOAL = np.asarray(CTX.scene.export()["default_goal_mm"], dtype=float)
 

@@ -16,6 +16,7 @@ socket for quick stops (no lock, no wait).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import logging
@@ -39,6 +40,8 @@ from service.control import protocol
 from service.control.interface import (
     COMMAND_TIMEOUT_S,
     LINK_POLL_PERIOD_S,
+    SIM_ORPHAN_EXIT_S,
+    SIM_ORPHAN_HOLD_S,
     ArmControl,
     ControlConfig,
     ControlEvent,
@@ -72,6 +75,39 @@ configuration; a loaded 2-core machine needs seconds)."""
 SIM_RT_PRIORITY_OFFSET = 10
 """The simulated arm runs this many FIFO levels above the control process (it is the
 hardware: its timing must not be what the loop's figures measure)."""
+
+
+_SPAWNED: set[subprocess.Popen[bytes]] = set()
+_SPAWNED_LOCK = threading.Lock()
+
+
+def _reap_at_exit() -> None:
+    """At a normal interpreter exit, stop the processes this one started and did not stop
+    (a test that failed before ``close()``). Not after kill -9: then they must live on."""
+    with _SPAWNED_LOCK:
+        procs = list(_SPAWNED)
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(OSError):
+                p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10.0)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(OSError):
+                p.kill()
+
+
+atexit.register(_reap_at_exit)
+
+
+def stop_spawned() -> int:
+    """Stop every process started by this interpreter's controls (SIGTERM: controlled stop);
+    the number that were still running. For test teardown."""
+    with _SPAWNED_LOCK:
+        procs = [p for p in _SPAWNED if p.poll() is None]
+    _reap_at_exit()
+    return len(procs)
 
 
 class SimHandleClient(SimArmHandle):
@@ -381,9 +417,13 @@ class ProcessArmControl(ArmControl):
                 cmd += ["--simulated-arm"]
                 if q0 is not None:
                     cmd += ["--q0", q0]
+            hold, leave = c.orphan_hold_s, c.orphan_exit_s
+            if c.simulated_arm:
+                hold = SIM_ORPHAN_HOLD_S if hold is None else hold
+                leave = max(SIM_ORPHAN_EXIT_S, hold) if leave is None else leave
             for flag, value in (
-                ("--orphan-hold-s", c.orphan_hold_s),
-                ("--orphan-exit-s", c.orphan_exit_s),
+                ("--orphan-hold-s", hold),
+                ("--orphan-exit-s", leave),
                 ("--link-timeout-s", c.link_timeout_s),
             ):
                 if value is not None:
@@ -397,6 +437,8 @@ class ProcessArmControl(ArmControl):
                 start_new_session=True,
             )
             self._procs.append(p)
+            with _SPAWNED_LOCK:
+                _SPAWNED.add(p)
             self._control_proc = p
             ready = _read_ready(p, START_TIMEOUT_S)
             if not ready.get("ready"):
@@ -431,7 +473,7 @@ class ProcessArmControl(ArmControl):
             "--record-frames",
             "2000000",
             "--exit-when-orphaned-s",
-            "30",
+            "5",
             "--sync-loss-timeout-s",
             repr(c.sim_sync_loss_timeout_s),
             "--heartbeat-ms",
@@ -452,6 +494,8 @@ class ProcessArmControl(ArmControl):
             start_new_session=True,
         )
         self._procs.append(p)
+        with _SPAWNED_LOCK:
+            _SPAWNED.add(p)
         self._sim_proc = p
         ready = _read_ready(p, START_TIMEOUT_S)
         if not ready.get("ready"):
@@ -462,6 +506,8 @@ class ProcessArmControl(ArmControl):
         return ControlResult.success("simulated arm started")
 
     def _kill_spawned(self) -> None:
+        with _SPAWNED_LOCK:
+            _SPAWNED.difference_update(self._procs)
         for p in self._procs:
             if p.poll() is None:
                 with contextlib.suppress(OSError):

@@ -85,6 +85,8 @@ __all__ = [
     "ORPHAN_EXIT_S",
     "ORPHAN_HOLD_S",
     "SEGMENT_ID_MAX_CHARS",
+    "SIM_ORPHAN_EXIT_S",
+    "SIM_ORPHAN_HOLD_S",
     "ArmControl",
     "ControlEvent",
     "ControlResult",
@@ -113,6 +115,11 @@ drives enabled, waiting for a service to take over; then a CiA 402 quick stop.""
 ORPHAN_EXIT_S = 600.0
 """After the link is lost and no service took over for this long, the control process
 exits; the drives keep their quick-stop hold (their host-heartbeat consumer 0x1016)."""
+SIM_ORPHAN_HOLD_S = 10.0
+SIM_ORPHAN_EXIT_S = 20.0
+"""The same two timeouts when the arm is the simulated one this control started (a
+simulated arm with no service has nobody to hold for: it must not load the machine for
+ten minutes); the simulated arm exits 5 s after its control process."""
 COMMAND_TIMEOUT_S = 2.0
 """A command's round trip is abandoned after this long plus the command's own bound (e.g.
 ``enable``'s ``timeout_s``); the result is then ``LINK``."""
@@ -706,6 +713,6 @@ class ControlConfig:
     link_timeout_s: float | None = None
     """None: :data:`LINK_TIMEOUT_S` (tests shorten these three)."""
     orphan_hold_s: float | None = None
-    """None: :data:`ORPHAN_HOLD_S`."""
+    """None: :data:`ORPHAN_HOLD_S` (:data:`SIM_ORPHAN_HOLD_S` for a simulated arm)."""
     orphan_exit_s: float | None = None
-    """None: :data:`ORPHAN_EXIT_S`."""
+    """None: :data:`ORPHAN_EXIT_S` (:data:`SIM_ORPHAN_EXIT_S` for a simulated arm)."""
