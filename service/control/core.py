@@ -686,12 +686,14 @@ class ControlCore:
         if path is None:
             return ControlResult.refused(ResultCode.BAD_INPUT, why)
         with self._lock:
+            running = self._segment
+            for sh in (self._shell, running.shell if running is not None else self._shell):
+                if sh.latch_pending:  # a quick stop since: refused as latched, busy or not
+                    return self._latched_result(sh)
             busy = self._busy()
             if busy is not None:
                 return busy
             shell = self._shell
-            if shell.latch_pending:
-                return self._latched_result(shell)
             if self.driver.lifecycle is not Lifecycle.ACTIVE:
                 return ControlResult.refused(
                     ResultCode.NOT_ENABLED,
