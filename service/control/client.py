@@ -16,11 +16,13 @@ socket for quick stops (no lock, no wait).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import logging
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -38,6 +40,8 @@ from service.control import protocol
 from service.control.interface import (
     COMMAND_TIMEOUT_S,
     LINK_POLL_PERIOD_S,
+    SIM_ORPHAN_EXIT_S,
+    SIM_ORPHAN_HOLD_S,
     ArmControl,
     ControlConfig,
     ControlEvent,
@@ -73,6 +77,39 @@ SIM_RT_PRIORITY_OFFSET = 10
 hardware: its timing must not be what the loop's figures measure)."""
 
 
+_SPAWNED: set[subprocess.Popen[bytes]] = set()
+_SPAWNED_LOCK = threading.Lock()
+
+
+def _reap_at_exit() -> None:
+    """At a normal interpreter exit, stop the processes this one started and did not stop
+    (a test that failed before ``close()``). Not after kill -9: then they must live on."""
+    with _SPAWNED_LOCK:
+        procs = list(_SPAWNED)
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(OSError):
+                p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10.0)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(OSError):
+                p.kill()
+
+
+atexit.register(_reap_at_exit)
+
+
+def stop_spawned() -> int:
+    """Stop every process started by this interpreter's controls (SIGTERM: controlled stop);
+    the number that were still running. For test teardown."""
+    with _SPAWNED_LOCK:
+        procs = [p for p in _SPAWNED if p.poll() is None]
+    _reap_at_exit()
+    return len(procs)
+
+
 class SimHandleClient(SimArmHandle):
     """:class:`SimArmHandle` over the simulated arm's handle socket (``drivers.sim_handle``)."""
 
@@ -81,6 +118,7 @@ class SimHandleClient(SimArmHandle):
         self._lock = threading.Lock()
         self._sock: socket.socket | None = None
         self._file: Any = None
+        self._last_t_s = float("nan")
 
     def _call(self, op: str, **args: Any) -> Any:
         with self._lock:
@@ -104,7 +142,14 @@ class SimHandleClient(SimArmHandle):
                         raise ConnectionError(f"simulated arm handle {self.path}: {exc}") from exc
         if not reply.get("ok"):
             raise ValueError(str(reply.get("error")))
+        t = reply.get("t_s")
+        if isinstance(t, int | float):
+            self._last_t_s = float(t)
         return reply.get("value")
+
+    @property
+    def last_applied_t_s(self) -> float:
+        return self._last_t_s
 
     def _close_locked(self) -> None:
         with contextlib.suppress(OSError):
@@ -337,6 +382,7 @@ class ProcessArmControl(ArmControl):
                         return res
             q0 = ",".join(repr(float(v)) for v in c.q0_rad) if c.q0_rad is not None else None
             cmd = [
+                *_rt_prefix(c.realtime, c.rt_priority),
                 sys.executable,
                 "-m",
                 "service.control",
@@ -371,9 +417,13 @@ class ProcessArmControl(ArmControl):
                 cmd += ["--simulated-arm"]
                 if q0 is not None:
                     cmd += ["--q0", q0]
+            hold, leave = c.orphan_hold_s, c.orphan_exit_s
+            if c.simulated_arm:
+                hold = SIM_ORPHAN_HOLD_S if hold is None else hold
+                leave = max(SIM_ORPHAN_EXIT_S, hold) if leave is None else leave
             for flag, value in (
-                ("--orphan-hold-s", c.orphan_hold_s),
-                ("--orphan-exit-s", c.orphan_exit_s),
+                ("--orphan-hold-s", hold),
+                ("--orphan-exit-s", leave),
                 ("--link-timeout-s", c.link_timeout_s),
             ):
                 if value is not None:
@@ -387,6 +437,8 @@ class ProcessArmControl(ArmControl):
                 start_new_session=True,
             )
             self._procs.append(p)
+            with _SPAWNED_LOCK:
+                _SPAWNED.add(p)
             self._control_proc = p
             ready = _read_ready(p, START_TIMEOUT_S)
             if not ready.get("ready"):
@@ -402,7 +454,9 @@ class ProcessArmControl(ArmControl):
     def _spawn_sim(self, channel: str, env: dict[str, str], log: Any) -> ControlResult:
         c = self.config
         q0 = c.q0_rad if c.q0_rad is not None else (0.0,) * 5
+        sim_prio = min(c.rt_priority + SIM_RT_PRIORITY_OFFSET, 98)
         cmd = [
+            *_rt_prefix(c.realtime, sim_prio),
             sys.executable,
             "-m",
             "drivers.sim_arm",
@@ -419,7 +473,7 @@ class ProcessArmControl(ArmControl):
             "--record-frames",
             "2000000",
             "--exit-when-orphaned-s",
-            "30",
+            "5",
             "--sync-loss-timeout-s",
             repr(c.sim_sync_loss_timeout_s),
             "--heartbeat-ms",
@@ -430,7 +484,7 @@ class ProcessArmControl(ArmControl):
         if c.robot_file is not None:
             cmd += ["--robot", c.robot_file]
         if c.realtime:
-            cmd += ["--rt-priority", str(min(c.rt_priority + SIM_RT_PRIORITY_OFFSET, 98))]
+            cmd += ["--rt-priority", str(sim_prio)]
         p = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
@@ -440,6 +494,8 @@ class ProcessArmControl(ArmControl):
             start_new_session=True,
         )
         self._procs.append(p)
+        with _SPAWNED_LOCK:
+            _SPAWNED.add(p)
         self._sim_proc = p
         ready = _read_ready(p, START_TIMEOUT_S)
         if not ready.get("ready"):
@@ -450,6 +506,8 @@ class ProcessArmControl(ArmControl):
         return ControlResult.success("simulated arm started")
 
     def _kill_spawned(self) -> None:
+        with _SPAWNED_LOCK:
+            _SPAWNED.difference_update(self._procs)
         for p in self._procs:
             if p.poll() is None:
                 with contextlib.suppress(OSError):
@@ -698,6 +756,17 @@ class ProcessArmControl(ArmControl):
         t_end = time.monotonic() + timeout_s
         while (self.cdir / INFO_FILE).exists() and time.monotonic() < t_end:
             time.sleep(0.05)
+
+
+def _rt_prefix(realtime: bool, priority: int) -> list[str]:
+    """``chrt -f PRIORITY`` when real time is asked for and allowed (root): the child runs at
+    FIFO from its first instruction, imports included (on a loaded 2-core machine its start
+    then takes its CPU time, not 5-10x that). Elsewhere the child applies, or reports the
+    fallback of, the policy itself (:mod:`service.control.realtime`)."""
+    chrt = shutil.which("chrt")
+    if not realtime or chrt is None or not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return []
+    return [chrt, "-f", str(priority)]
 
 
 def _read_ready(p: subprocess.Popen[bytes], timeout_s: float) -> dict[str, Any]:

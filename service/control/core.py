@@ -300,10 +300,14 @@ class ControlCore:
         try:
             with self._lock:
                 seg = self._segment
+                shell = seg.shell if seg is not None else self._shell
+                # the cycle's time was read before this lock; a reset in the command thread
+                # may have stepped the monitor since: never step it backwards in time
+                now = max(now_s, shell.monitor.last_t_s)
                 if seg is not None:
-                    self._segment_cycle(seg, now_s)
+                    self._segment_cycle(seg, now)
                 else:
-                    self._idle_cycle(now_s)
+                    self._idle_cycle(now)
                 self._note_trips(seg)
         except Exception:
             self.cycle_errors += 1
@@ -682,12 +686,14 @@ class ControlCore:
         if path is None:
             return ControlResult.refused(ResultCode.BAD_INPUT, why)
         with self._lock:
+            running = self._segment
+            for sh in (self._shell, running.shell if running is not None else self._shell):
+                if sh.latch_pending:  # a quick stop since: refused as latched, busy or not
+                    return self._latched_result(sh)
             busy = self._busy()
             if busy is not None:
                 return busy
             shell = self._shell
-            if shell.latch_pending:
-                return self._latched_result(shell)
             if self.driver.lifecycle is not Lifecycle.ACTIVE:
                 return ControlResult.refused(
                     ResultCode.NOT_ENABLED,
@@ -889,6 +895,7 @@ class ControlCore:
             "telemetry_dropped": self.ring.dropped if self.ring is not None else 0,
             "control_period_s": self.period_s,
             "quick_stops": self._quick_stops,
+            "sync_source": self.driver.sync_description,
         }
 
 
