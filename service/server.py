@@ -105,6 +105,12 @@ long for a valid one, then answers ``state_stale``."""
 AT_REST_WAIT_S = 3.0
 """A preempting execution waits this long for the stopped arm to come to rest."""
 
+CONTROL_LINK_TIMEOUT_S = 3.0
+"""The control process takes a service that has said nothing for this long for stalled, and
+stops the arm along its path (a dead one is seen at once: its sockets close). Three seconds:
+a service starved by a loaded host is slow, not gone; the arm is under the control process's
+own monitor the whole time."""
+
 RECORD_AFTER_STOP_S = 2.0
 """An operation's recording keeps the measured arm for this long after its final."""
 
@@ -340,6 +346,7 @@ class SaroaService:
             max_bus_load=s.bus.max_bus_load,
             robot_file=str(s.robot_file) if s.robot_file else None,
             driver_options={"feedback_timeout_s": s.bus.feedback_timeout_s},
+            link_timeout_s=CONTROL_LINK_TIMEOUT_S,
         )
 
     def stop(self, reason: str = "shutdown") -> None:
