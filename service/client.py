@@ -1,4 +1,10 @@
-"""A Python client of the service over zenoh (multicast scouting off, explicit endpoint)."""
+"""A Python client of the service over zenoh (multicast scouting off, explicit endpoint).
+
+Every failure is a :class:`ServiceError` whose ``error`` is the service's own (an
+:class:`~service.api.ErrorReply` kind) or one of the client's: ``unreachable`` (no session,
+or nobody answers the key), ``timeout`` (no reply in time) and ``bad_reply`` (a reply that
+is not the service's schema).
+"""
 
 from __future__ import annotations
 
@@ -7,33 +13,94 @@ import json
 import queue
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from service import api
-from service.zenoh_edge import open_session
+from service.security import CLIENT_MAX_MESSAGE_BYTES
+from service.zenoh_edge import config_value, load_config_file, open_session
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+#: How often a follower re-checks ``state`` while it holds a final that ``state`` denies.
+FINAL_RECHECK_S = 0.5
 
 
 class ServiceError(RuntimeError):
     """The service answered with a structured error, or did not answer in time."""
 
     def __init__(self, error: str, message: str) -> None:
-        super().__init__(f"{error}: {message}")
+        super().__init__(f"{error}: {message}" if message else error)
         self.error = error
         self.message = message
 
 
+def _endpoints(connect: str | None, zenoh_config: Path | None) -> list[str]:
+    if connect:
+        return [connect]
+    if zenoh_config is not None:
+        eps = config_value(load_config_file(zenoh_config), "connect/endpoints")
+        if isinstance(eps, list) and eps:
+            return [str(e) for e in eps]
+    return [DEFAULT_CONNECT]
+
+
+def error_from_payload(raw: bytes, name: str) -> ServiceError:
+    """The :class:`ServiceError` an error reply's payload stands for."""
+    text = raw.decode(errors="replace").strip()
+    try:
+        err = api.ErrorReply.model_validate_json(raw)
+        return ServiceError(err.error, err.message)
+    except ValidationError:
+        pass
+    try:
+        d = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        d = None
+    if isinstance(d, dict) and isinstance(d.get("error"), str):
+        return ServiceError(d["error"], str(d.get("message", "")))
+    if text.lower() == "timeout":  # zenoh's own reply when the query times out
+        return ServiceError("timeout", f"no reply to {name} in time")
+    return ServiceError("bad_reply", f"{name}: {text[:200] or 'empty error reply'}")
+
+
 class SaroaClient:
-    """Talks to ``saroa serve`` at ``connect`` (e.g. ``tcp/127.0.0.1:7447``)."""
+    """Talks to ``saroa serve`` at ``connect`` (e.g. ``tcp/127.0.0.1:7447``).
+
+    ``zenoh_config`` is a client config of the deployment's (``saroa security init``
+    writes ``operator.json5`` and ``observer.json5``): its TLS keys and, unless ``connect``
+    is given, its endpoints."""
 
     def __init__(
-        self, connect: str, *, key_prefix: str = "saroa/arm1", timeout_s: float = 30.0
+        self,
+        connect: str | None = None,
+        *,
+        key_prefix: str = "saroa/arm1",
+        timeout_s: float = 30.0,
+        zenoh_config: Path | None = None,
     ) -> None:
         self.prefix = key_prefix.rstrip("/")
         self.timeout_s = timeout_s
-        self.session = open_session(mode="client", connect=[connect])
+        self.endpoints = _endpoints(connect, zenoh_config)
+        where = ", ".join(self.endpoints)
+        try:
+            self.session = open_session(
+                mode="client",
+                connect=self.endpoints,
+                config_file=zenoh_config,
+                max_message_bytes=CLIENT_MAX_MESSAGE_BYTES,
+            )
+        except RuntimeError as exc:
+            hint = ""
+            if any(e.startswith(("tls/", "quic/")) for e in self.endpoints):
+                hint = " (or the TLS handshake failed: check the certificate and CA in the config)"
+            if "Unable to connect" in str(exc):
+                raise ServiceError(
+                    "unreachable", f"no saroa serve answering at {where}{hint}"
+                ) from None
+            raise ServiceError("unreachable", f"cannot reach {where}: {_first_line(exc)}") from None
 
     def close(self) -> None:
         """Close the session; idempotent."""
@@ -48,23 +115,33 @@ class SaroaClient:
 
     def call_raw(self, name: str, payload: bytes, timeout_s: float | None = None) -> bytes:
         """One query; returns the reply payload or raises :class:`ServiceError`."""
-        replies = self.session.get(
-            f"{self.prefix}/{name}", payload=payload, timeout=timeout_s or self.timeout_s
-        )
+        timeout = timeout_s or self.timeout_s
+        t0 = time.monotonic()
+        replies = self.session.get(f"{self.prefix}/{name}", payload=payload, timeout=timeout)
         for reply in replies:
             if reply.ok is not None:
                 return bytes(reply.ok.payload.to_bytes())
-            err = reply.err.payload.to_bytes() if reply.err is not None else b"{}"
-            try:
-                e = json.loads(err)
-                raise ServiceError(str(e.get("error", "error")), str(e.get("message", "")))
-            except json.JSONDecodeError:
-                raise ServiceError("error", err.decode(errors="replace")) from None
-        raise ServiceError("timeout", f"no reply to {name} within {timeout_s or self.timeout_s} s")
+            raw = bytes(reply.err.payload.to_bytes()) if reply.err is not None else b""
+            err = error_from_payload(raw, name)
+            if err.error == "timeout":
+                raise ServiceError("timeout", f"no reply to {name} within {timeout:g} s") from None
+            raise err
+        if time.monotonic() - t0 < timeout:
+            raise ServiceError(
+                "unreachable",
+                f"no saroa serve answering {self.prefix}/{name} at {', '.join(self.endpoints)} "
+                f"(none is running there, or your certificate may not send {name})",
+            )
+        raise ServiceError("timeout", f"no reply to {name} within {timeout:g} s")
 
     def _call(self, name: str, req: BaseModel | None, model: type[Any]) -> Any:
         raw = self.call_raw(name, req.model_dump_json().encode() if req is not None else b"{}")
-        return model.model_validate_json(raw)
+        try:
+            return model.model_validate_json(raw)
+        except ValidationError:
+            # an error sent as a result reply is still the service's error
+            err = error_from_payload(raw, name)
+            raise err from None
 
     def plan(self, req: api.PlanRequest) -> api.PlanResponse:
         """``plan``."""
@@ -119,12 +196,23 @@ class SaroaClient:
         """``recover`` and follow its operation to the final update."""
         return self._follow(self.recover, on_progress, timeout_s)
 
+    def _still_running(self, operation_id: str) -> bool:
+        """``state`` (answered only by the service's queryable) still shows the operation."""
+        try:
+            s = self.state()
+        except ServiceError:
+            return False  # cannot tell: do not hold a final back on a failed query
+        return s.operation_id == operation_id and s.operating_state in ("BUSY", "PAUSED")
+
     def _follow(
         self,
         start: Callable[[], api.ExecuteResponse],
         on_progress: Callable[[api.OperationUpdate], None] | None,
         timeout_s: float,
     ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
+        """Follow an operation to its final. A final is believed only once ``state`` no longer
+        shows the operation running: anyone who may publish on ``operation/<id>`` (no
+        access control) could forge one while the arm still moves."""
         updates: queue.Queue[api.OperationUpdate] = queue.Queue(maxsize=1000)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -138,18 +226,33 @@ class SaroaClient:
             resp = start()
             if not resp.accepted or resp.operation_id is None:
                 return resp, None
+            op_id = resp.operation_id
             deadline = time.monotonic() + timeout_s
+            held: api.OperationUpdate | None = None
             while time.monotonic() < deadline:
                 try:
-                    u = updates.get(timeout=0.5)
+                    u = updates.get(timeout=FINAL_RECHECK_S)
                 except queue.Empty:
+                    if held is not None and not self._still_running(op_id):
+                        return resp, held
                     continue
-                if u.operation_id != resp.operation_id:
+                if u.operation_id != op_id:
+                    continue
+                if u.phase == "final":
+                    if not self._still_running(op_id):
+                        if on_progress is not None:
+                            on_progress(u)
+                        return resp, u
+                    held = u  # the service still runs it: not (yet) believed
                     continue
                 if on_progress is not None:
                     on_progress(u)
-                if u.phase == "final":
-                    return resp, u
-            raise ServiceError("timeout", f"operation {resp.operation_id} did not finish")
+            raise ServiceError("timeout", f"operation {op_id} did not finish in {timeout_s:g} s")
         finally:
             sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _first_line(exc: BaseException) -> str:
+    """A foreign error's first line, without the Rust source location zenoh appends."""
+    line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return line.split(" at /")[0].strip()

@@ -65,7 +65,7 @@ from service.run_job import gc_frozen, wait_for_feedback
 from service.safety_shell import SafetyShell
 from service.settings import ServiceSettings
 from service.streamer import Execution, ExecutionResult, Outcome, merge_summaries
-from service.zenoh_edge import open_session
+from service.zenoh_edge import open_service_session
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger("saroa.service")
@@ -248,9 +248,7 @@ class SaroaService:
         gc.freeze()  # start-up objects never need scanning; see run_job.gc_frozen
         ctx = self._context("bladder")
         self._shell = self._make_shell(ctx)
-        self.session = open_session(
-            mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
-        )
+        self.session = open_service_session(s)
         for name in (*QUERYABLES,):
             self._decls.append(
                 self.session.declare_queryable(f"{self.prefix}/{name}", self._on_query(name))
