@@ -13,18 +13,69 @@ import typer
 
 from service.planning_job import BadInput, PlanningContext, parse_point_mm, plan_between
 
+# rich_markup_mode=None: click's help, where a flag shows as a flag (``--json``), not as
+# ``--json <bool>`` (typer's rich help prints a metavar for every option)
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    rich_markup_mode=None,
     help="Saroa trajectory service: plan, time, stream and guard the holder arm.",
 )
-scene_app = typer.Typer(no_args_is_help=True, help="Inspect scenes.")
+scene_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Inspect scenes.")
 app.add_typer(scene_app, name="scene")
+
+#: ``saroa run``'s exit code when the safety monitor stopped the motion (2: bad input).
+EXIT_STOPPED_BY_SAFETY = 3
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"saroa {version('saroa-trajectory')}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
+) -> None:
+    """Saroa trajectory service: plan, time, stream and guard the holder arm."""
+    del version
+
+
+def human(value: object, digits: int = 2) -> str:
+    """A value for people: floats rounded (``10.14``), None as ``-``."""
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}" if math.isfinite(value) else str(value)
+    if isinstance(value, list | tuple):
+        return ", ".join(human(v, digits) for v in value)
+    return str(value)
+
+
+def status_line(status: str, reason: str | None, extra: str = "") -> str:
+    """``status: reason extra``, without repeating the status word (``accepted: accepted``)
+    or printing a missing reason."""
+    r = (reason or "").strip()
+    if r.lower() == status.lower():
+        r = ""
+    elif r.lower().startswith(status.lower() + ":"):
+        r = r[len(status) + 1 :].strip()
+    text = f"{status}: {r}" if r else status
+    return f"{text} {extra}".strip()
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print a one-line reason to stderr and exit."""
-    typer.echo(f"error: {message}", err=True)
+    text = "; ".join(line.strip() for line in message.splitlines() if line.strip())
+    typer.echo(f"error: {text.removeprefix('error: ')}", err=True)
     raise typer.Exit(code)
 
 
@@ -109,15 +160,27 @@ def plan(
 @scene_app.command("export")
 def scene_export(
     name: Annotated[str, typer.Argument(help="scene name or file")],
-    as_json: Annotated[bool, typer.Option("--json", help="print JSON (the default)")] = True,
+    as_json: Annotated[
+        bool, typer.Option("--json/--no-json", help="print JSON (the default), or a summary")
+    ] = True,
 ) -> None:
-    """Print a scene's primitives, port and base pose as JSON."""
+    """Print a scene's primitives, port and base pose (JSON, or a summary for people)."""
     try:
         ctx = PlanningContext.open(name)
     except BadInput as exc:
         fail(str(exc))
-    del as_json
-    emit_json(ctx.scene.export())
+    d: dict[str, Any] = dict(ctx.scene.export())
+    if as_json:
+        emit_json(d)
+        return
+    typer.echo(f"scene {ctx.scene.name}: port at ({human(d.get('port_mm'), 1)}) mm")
+    for prim in d.get("primitives", []):
+        kind = prim.get("kind") or prim.get("type") or "primitive"
+        size = prim.get("radii_mm")
+        typer.echo(
+            f"  {prim.get('name', '?')}: {kind}"
+            + (f", radii ({human(size, 1)}) mm" if size is not None else "")
+        )
 
 
 @app.command()
@@ -160,7 +223,10 @@ def run(
     tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = 20.0,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """Plan, time and stream to the arm (the in-process simulated arm by default)."""
+    """Plan, time and stream to the arm (the in-process simulated arm by default).
+
+    Exit code 0 when the motion succeeded, 3 when the safety monitor stopped it, 2 for bad
+    input, 1 for any other failure."""
     from service.run_job import Fault
     from service.run_job import run as run_job
 
@@ -203,7 +269,7 @@ def run(
     if as_json:
         emit_json(data)
     else:
-        typer.echo(f"{data['status']}: {data.get('reason', '')}")
+        typer.echo(status_line(str(data["status"]), data.get("reason")))
         for key in (
             "planned_duration_s",
             "achieved_duration_s",
@@ -212,11 +278,13 @@ def run(
             "trajectory_setpoints_after_trip",
             "stop_ramp_setpoints",
         ):
-            if key in data:
-                typer.echo(f"  {key}: {data[key]}")
+            if data.get(key) is not None:
+                typer.echo(f"  {key}: {human(data[key])}")
         if data.get("safety_event"):
             typer.echo(f"  safety event: {data['safety_event']['reason']}")
-    if data["status"] not in ("succeeded", "stopped_by_safety"):
+    if data["status"] == "stopped_by_safety":
+        raise typer.Exit(EXIT_STOPPED_BY_SAFETY)
+    if data["status"] != "succeeded":
         raise typer.Exit(1)
 
 
@@ -242,34 +310,127 @@ def sim_arm(ctx: typer.Context) -> None:
     raise typer.Exit(sim_main(list(ctx.args)))
 
 
-client_app = typer.Typer(no_args_is_help=True, help="Talk to a running saroa serve.")
+client_app = typer.Typer(
+    no_args_is_help=True, rich_markup_mode=None, help="Talk to a running saroa serve."
+)
 app.add_typer(client_app, name="client")
-ConnectOpt = Annotated[str, typer.Option("--connect", help="service endpoint")]
-PrefixOpt = Annotated[str, typer.Option("--key-prefix", help="key prefix")]
+ConnectOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--connect",
+        help="service (or router) endpoint; default: the --zenoh-config's, else tcp/127.0.0.1:7447",
+    ),
+]
+PrefixOpt = Annotated[str, typer.Option("--key-prefix", help="the service's key prefix")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print the reply as one JSON object")]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        help="a client zenoh config (json5): TLS keys and endpoints, e.g. operator.json5 "
+        "from saroa security init",
+    ),
+]
+VelOpt = Annotated[float, typer.Option(help="fraction of the joints' velocity limits (0, 1]")]
+AccOpt = Annotated[float, typer.Option(help="fraction of the joints' acceleration limits (0, 1]")]
 
 
 @app.command()
 def serve(
     config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
     listen: Annotated[str | None, typer.Option("--listen", help="zenoh endpoint")] = None,
-    print_config: Annotated[bool, typer.Option(help="print the settings and exit")] = False,
+    data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--data-dir",
+            help="the folder for the journal, recordings and lock "
+            "(default $XDG_STATE_HOME/saroa, i.e. ~/.local/state/saroa)",
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool, typer.Option("--print-config", help="print the settings and exit")
+    ] = False,
 ) -> None:
-    """Run the plan-and-execute service until SIGTERM/SIGINT (then a controlled stop)."""
-    import logging
+    """Run the plan-and-execute service until SIGTERM/SIGINT (then a controlled stop).
 
-    from service.server import serve_forever
+    Logs one line per request and per operation outcome on stderr; exits within 2 s of
+    SIGTERM. A second serve on the same data folder exits 1 at once."""
+    from service.serve_main import serve as serve_main
+    from service.serve_main import setup_logging
     from service.settings import load_settings
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging()
     try:
-        settings = load_settings(config, listen=listen)
+        settings = load_settings(config, listen=listen, data_dir=data_dir)
     except ValueError as exc:
-        fail(str(exc).splitlines()[0] if str(exc) else repr(exc))
+        fail(str(exc) or repr(exc))
     if print_config:
         typer.echo(settings.model_dump_json(indent=2))
         return
-    raise typer.Exit(serve_forever(settings))
+    raise typer.Exit(serve_main(settings))
+
+
+security_app = typer.Typer(
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="A deployment's certificates, access rules and zenoh configs.",
+)
+app.add_typer(security_app, name="security")
+
+
+@security_app.command("init")
+def security_init(
+    folder: Annotated[Path, typer.Argument(help="the folder to write (created, mode 0700)")],
+    key_prefix: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--key-prefix",
+            help="a service's key prefix; repeat for several arms (needs --router)",
+        ),
+    ] = None,
+    router: Annotated[
+        str | None,
+        typer.Option(
+            help="services and clients meet at a zenoh router at this endpoint "
+            "(e.g. tls/localhost:7447), which enforces the rules; writes router.json5",
+        ),
+    ] = None,
+    listen: Annotated[
+        str | None,
+        typer.Option(help="without a router: the service's listener (tls/localhost:7447)"),
+    ] = None,
+    host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--host",
+            help="a name or address the service/router is reached at (certificate SAN); "
+            "repeat; default localhost and 127.0.0.1",
+        ),
+    ] = None,
+    days: Annotated[int, typer.Option(help="certificate lifetime, days")] = 365,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing CA")] = False,
+) -> None:
+    """Write a CA, certificates for the service, an operator and an observer, and the
+    matching configs: serve.toml (saroa serve --config), operator.json5 and observer.json5
+    (saroa client --zenoh-config)."""
+    from service.security import init_security
+
+    try:
+        res = init_security(
+            folder,
+            key_prefixes=key_prefix or ["saroa/arm1"],
+            router=router,
+            listen=listen,
+            hosts=host or ["localhost", "127.0.0.1"],
+            days=days,
+            force=force,
+        )
+    except (ValueError, FileExistsError) as exc:
+        fail(str(exc))
+    for p in res.files:
+        if p.suffix in (".toml", ".json5"):
+            typer.echo(str(p))
+    typer.echo(f"keys are owner-only; keep {folder / 'ca.key'} offline once done")
 
 
 @app.command()
@@ -306,13 +467,16 @@ def replay(
     raise typer.Exit(proc.wait())
 
 
-def _client(connect: str, prefix: str) -> Any:
+def _client(connect: str | None, prefix: str, zenoh_config: Path | None = None) -> Any:
     from service.client import SaroaClient
+    from service.zenoh_edge import ZenohConfigError
 
     try:
-        return SaroaClient(connect, key_prefix=prefix)
-    except RuntimeError as exc:
+        return SaroaClient(connect, key_prefix=prefix, zenoh_config=zenoh_config)
+    except ZenohConfigError as exc:
         fail(str(exc))
+    except RuntimeError as exc:
+        fail(str(exc), code=1)
 
 
 def _target(tip: str | None, joints: str | None, label: str) -> Any:
@@ -373,10 +537,11 @@ def client_plan(
     start: Annotated[str | None, typer.Option(help="start tip (default: measured)")] = None,
     scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
-    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
-    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Plan (and time) a move; prints the plan id."""
@@ -388,7 +553,7 @@ def client_plan(
         )
     except BadInput as exc:
         fail(str(exc))
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             resp = c.plan(req)
         except ServiceError as exc:
@@ -396,23 +561,54 @@ def client_plan(
     if as_json:
         typer.echo(resp.model_dump_json())
     else:
-        typer.echo(
-            f"{resp.status}: {resp.reason}; plan_id {resp.plan_id}; "
-            f"duration {resp.duration_s} s; planning {resp.planning_time_s * 1e3:.0f} ms"
-        )
+        extra = [f"planning {resp.planning_time_s * 1e3:.0f} ms"]
+        if resp.plan_id:
+            extra.insert(0, f"plan_id {resp.plan_id}")
+        if resp.duration_s is not None:
+            extra.insert(1, f"duration {human(resp.duration_s)} s")
+        typer.echo(status_line(resp.status, resp.reason) + "; " + "; ".join(extra))
     if resp.status != "success":
         raise typer.Exit(1)
 
 
 def _echo_accepted(resp: Any, as_json: bool) -> NoReturn:
     """Print an ``ExecuteResponse`` (JSON, or one line) and exit 0 if it was accepted."""
-    typer.echo(
-        resp.model_dump_json()
-        if as_json
-        else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
-        f"{resp.operation_id or ''}"
-    )
+    status = "accepted" if resp.accepted else "rejected"
+    op = f"(operation {resp.operation_id})" if resp.operation_id else ""
+    typer.echo(resp.model_dump_json() if as_json else status_line(status, resp.reason, op))
     raise typer.Exit(0 if resp.accepted else 1)
+
+
+def _follow_display(bar: Any, task: Any, label: str) -> Any:
+    """A progress callback: the bar's fraction, and PAUSED while the operation is paused."""
+
+    def on_update(u: Any) -> None:
+        if u.phase == "paused":
+            bar.update(task, description="PAUSED", completed=u.progress)
+        elif u.phase == "resumed":
+            bar.update(task, description=label, completed=u.progress)
+        else:
+            bar.update(task, completed=u.progress)
+
+    return on_update
+
+
+def _echo_final(final: Any, fallback_reason: str, suffix: str = "") -> None:
+    """The final result, its main metrics rounded for people, and the recording's path."""
+    if final is None:
+        typer.echo(status_line("rejected", fallback_reason))
+        return
+    typer.echo(status_line(final.result or "finished", final.reason) + suffix)
+    m = final.metrics or {}
+    shown = [
+        f"{k}: {human(m[k])}"
+        for k in sorted(m)
+        if k.endswith(("_s", "_mm", "_deg", "_rad")) and isinstance(m[k], int | float)
+    ]
+    if shown:
+        typer.echo("  " + "; ".join(shown))
+    if m.get("recording"):
+        typer.echo(f"  recording: {m['recording']}")
 
 
 @client_app.command("execute")
@@ -422,12 +618,15 @@ def client_execute(
     goal_joints: Annotated[str | None, typer.Option(help="goal joints, 5 rad")] = None,
     scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
-    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
-    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
-    preempt: Annotated[bool, typer.Option(help="stop a running operation first")] = False,
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    preempt: Annotated[
+        bool, typer.Option("--preempt", help="stop a running operation first")
+    ] = False,
     wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Execute a stored plan or an inline plan request."""
@@ -445,14 +644,14 @@ def client_execute(
         req = api.ExecuteRequest(plan_id=plan_id, plan=plan, preempt=preempt)
     except (BadInput, ValueError) as exc:
         fail(str(exc).splitlines()[0])
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             if not wait:
                 _echo_accepted(c.execute(req), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("executing", total=1.0)
                 resp, final = c.execute_and_wait(
-                    req, on_progress=lambda u: bar.update(task, completed=u.progress)
+                    req, on_progress=_follow_display(bar, task, "executing")
                 )
         except ServiceError as exc:
             fail(str(exc), code=1)
@@ -460,17 +659,16 @@ def client_execute(
     if as_json:
         emit_json(out)
     else:
-        typer.echo(
-            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
-        )
+        _echo_final(final, resp.reason)
     raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
 
 
 @client_app.command("recover")
 def client_recover(
     wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """After a stop left the forceps axis off the port (reset refused with the pivot error):
@@ -479,14 +677,14 @@ def client_recover(
 
     from service.client import ServiceError
 
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             if not wait:
                 _echo_accepted(c.recover(), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("realigning", total=1.0)
                 resp, final = c.recover_and_wait(
-                    on_progress=lambda u: bar.update(task, completed=u.progress)
+                    on_progress=_follow_display(bar, task, "realigning")
                 )
             state = c.state()
         except ServiceError as exc:
@@ -499,18 +697,17 @@ def client_recover(
     if as_json:
         emit_json(out)
     else:
-        typer.echo(
-            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
-            f" ({state.operating_state}: {state.reason})"
-        )
+        _echo_final(final, resp.reason, f" ({status_line(state.operating_state, state.reason)})")
     aligned = final is not None and final.result == "succeeded"
     raise typer.Exit(0 if aligned and state.operating_state == "ENABLED" else 1)
 
 
-def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
+def _command(
+    name: str, connect: str | None, key_prefix: str, as_json: bool, zenoh_config: Path | None
+) -> None:
     from service.client import ServiceError
 
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             resp = c.state() if name == "state" else c.command(name)
         except ServiceError as exc:
@@ -518,20 +715,23 @@ def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
     if as_json:
         typer.echo(resp.model_dump_json())
     elif name == "state":
-        typer.echo(f"{resp.operating_state}: {resp.reason}")
+        typer.echo(status_line(resp.operating_state, resp.reason))
     else:
-        typer.echo(f"{'ok' if resp.ok else 'refused'}: {resp.reason} ({resp.operating_state})")
+        typer.echo(
+            status_line("ok" if resp.ok else "refused", resp.reason, f"({resp.operating_state})")
+        )
     if name != "state" and not resp.ok:
         raise typer.Exit(1)
 
 
 def _register(name: str, doc: str) -> None:
     def cmd(
-        connect: ConnectOpt = "tcp/127.0.0.1:7447",
+        connect: ConnectOpt = None,
         key_prefix: PrefixOpt = "saroa/arm1",
+        zenoh_config: ZenohConfigOpt = None,
         as_json: JsonOpt = False,
     ) -> None:
-        _command(name, connect, key_prefix, as_json)
+        _command(name, connect, key_prefix, as_json, zenoh_config)
 
     cmd.__doc__ = doc
     client_app.command(name)(cmd)
