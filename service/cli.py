@@ -337,7 +337,10 @@ AccOpt = Annotated[float, typer.Option(help="fraction of the joints' acceleratio
 
 @app.command()
 def serve(
-    config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
+    config: Annotated[
+        list[Path] | None,
+        typer.Option("--config", help="TOML settings file; repeat to layer (later wins)"),
+    ] = None,
     listen: Annotated[str | None, typer.Option("--listen", help="zenoh endpoint")] = None,
     data_dir: Annotated[
         Path | None,

@@ -488,6 +488,16 @@ def init_security(
     ca.save(ca_pem, ca_key)
     written += [ca_pem, ca_key]
     listen_ep = listen or f"tls/localhost:{DEFAULT_PORT}"
+    hosts = list(hosts)
+    router_listen = router
+    if router is not None:
+        from service.settings import endpoint_host, is_loopback
+
+        _proto, rhost = endpoint_host(router)
+        if rhost is not None and rhost not in hosts:
+            hosts.append(rhost)  # the name clients connect to must be in its certificate
+        if not is_loopback(rhost):  # reached from other machines: listen on every address
+            router_listen = router.split("/", 1)[0] + "/0.0.0.0:" + router.rsplit(":", 1)[1]
     arms: list[ArmAccess] = []
     router_cn = "saroa-router"
     if router is not None:
@@ -569,7 +579,7 @@ def init_security(
             dump_json5(
                 {
                     "mode": "router",
-                    "listen": {"endpoints": [router]},
+                    "listen": {"endpoints": [router_listen]},
                     "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
                     "transport": {
                         "link": {

@@ -23,6 +23,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -382,17 +383,30 @@ def describe_errors(exc: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def load_settings(config_file: Path | None = None, **overrides: Any) -> ServiceSettings:
-    """Build the settings from a TOML file, the environment and explicit overrides.
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_settings(
+    config_file: Path | Sequence[Path] | None = None, **overrides: Any
+) -> ServiceSettings:
+    """Build the settings from TOML files (later ones override earlier ones, tables merged),
+    the environment and explicit overrides.
 
     Raises :class:`SettingsError` naming each bad field and why."""
     _CONFIG_FILE.clear()
-    if config_file is not None:
+    files = [config_file] if isinstance(config_file, str | Path) else list(config_file or [])
+    for f in files:
         try:
-            data = tomllib.loads(Path(config_file).read_text())
+            data = tomllib.loads(Path(f).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise SettingsError(f"config file {config_file}: {exc}") from exc
-        _CONFIG_FILE.update(_relative_to(data, Path(config_file).resolve().parent))
+            raise SettingsError(f"config file {f}: {exc}") from exc
+        merged = _merge(dict(_CONFIG_FILE), _relative_to(data, Path(f).resolve().parent))
+        _CONFIG_FILE.clear()
+        _CONFIG_FILE.update(merged)
     clean = {k: v for k, v in overrides.items() if v is not None}
     try:
         return ServiceSettings(**clean)
