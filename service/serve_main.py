@@ -7,16 +7,20 @@
 - **One service per data folder.** The lock (``DATA/serve.lock``, and one beside the
   journal if it lives elsewhere) is taken before anything starts; a second ``serve`` on
   the same folder prints one line naming the holder's pid and exits 1 at once.
-- **SIGTERM / SIGINT exit within :data:`EXIT_DEADLINE_S`** in every phase: the service
-  starts in a thread, the main thread waits for a signal, then stops the service (a
-  controlled stop of any motion first). If start-up or the stop has not finished by the
-  deadline (a roadmap build in the planning process, a slow bus), the planning processes
-  are terminated and the process exits with :data:`EXIT_FORCED`; the drives then
-  quick-stop on their own when SYNC and the host heartbeat stop.
+- **SIGTERM / SIGINT exit within :data:`EXIT_DEADLINE_S`** in every phase. During start-up
+  (drives not yet enabled) the signals keep their default action: the kernel ends the
+  process at once. Once serving, the main thread waits for a signal, then stops the
+  service (a controlled stop of any motion first); a faulthandler watchdog, which needs no
+  GIL, ends the process if the stop outruns the deadline. The planning processes get
+  :data:`PLANNER_GRACE_S`, then are ended (they hold only roadmap caches). If start-up or
+  the stop has not finished by the deadline (a slow bus, a stuck thread), the process exits
+  with :data:`EXIT_FORCED`; the drives then quick-stop on their own when SYNC and the host
+  heartbeat stop.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import fcntl
 import json
 import logging
@@ -38,6 +42,8 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 QUIET_EXCEPT = ("saroa",)
 #: From the signal to the process's exit, at most (docker-compose's grace period is larger).
 EXIT_DEADLINE_S = 1.8
+#: How long the stop may wait for the planning processes before they are ended.
+PLANNER_GRACE_S = 0.5
 EXIT_OK = 0
 EXIT_LOCKED = 1
 EXIT_FORCED = 1
@@ -55,12 +61,14 @@ class DataFolderLocked(RuntimeError):
 
 
 def lock_paths(settings: ServiceSettings) -> list[Path]:
-    """The lock files: the data folder's, and the journal folder's if it is elsewhere."""
-    paths = [settings.data_dir / "serve.lock"]
-    journal_dir = settings.journal_path.parent
-    if journal_dir.resolve() != settings.data_dir.resolve():
-        paths.append(journal_dir / "serve.lock")
-    return paths
+    """The lock file of the journal's owner: ``DATA/serve.lock`` when the journal lives in
+    the data folder (the default), else beside the journal (recordings are named uniquely
+    and need none)."""
+    data = settings.data_dir.resolve()
+    journal = settings.journal_path.resolve()
+    if journal.is_relative_to(data):
+        return [settings.data_dir / "serve.lock"]
+    return [settings.journal_path.parent / "serve.lock"]
 
 
 def acquire_lock(path: Path) -> IO[str]:
@@ -103,10 +111,14 @@ def serve(settings: ServiceSettings, *, out: IO[str] | None = None) -> int:
         del frame
         if not signalled.is_set():
             signal_at.append(time.monotonic())
+            # a backstop that needs no GIL: dump every thread's stack and _exit(1)
+            faulthandler.dump_traceback_later(EXIT_DEADLINE_S + 0.2, exit=True)
             LOG.info("signal %d: controlled stop", signum)
         signalled.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # during start-up a signal ends the process at once, in the kernel: the drives are not
+    # enabled yet, and a Python handler could wait on a start-up thread holding the GIL
+    old = {s: signal.signal(s, signal.SIG_DFL) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         with ExitStack() as stack:
             try:
@@ -115,14 +127,19 @@ def serve(settings: ServiceSettings, *, out: IO[str] | None = None) -> int:
             except DataFolderLocked as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return EXIT_LOCKED
-            return _run(settings, signalled, signal_at, out)
+            return _run(settings, signalled, signal_at, out, on_signal)
     finally:
+        faulthandler.cancel_dump_traceback_later()
         for s, h in old.items():
             signal.signal(s, h)
 
 
 def _run(
-    settings: ServiceSettings, signalled: threading.Event, signal_at: list[float], out: IO[str]
+    settings: ServiceSettings,
+    signalled: threading.Event,
+    signal_at: list[float],
+    out: IO[str],
+    on_signal: Any,
 ) -> int:
     from service.server import SaroaService
 
@@ -141,8 +158,9 @@ def _run(
             started.set()
 
     threading.Thread(target=start, name="saroa-start", daemon=True).start()
-    while not (started.is_set() or signalled.is_set()):
-        started.wait(0.1)
+    started.wait()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, on_signal)
     if failure:
         LOG.error("start-up failed: %s", failure[0])
         print(f"error: start-up failed: {failure[0]}", file=sys.stderr)
@@ -183,6 +201,11 @@ def _stop_within(svc: Any, signal_at: list[float], started: threading.Event) -> 
             done.set()
 
     threading.Thread(target=stop, name="saroa-stop", daemon=True).start()
+    if not done.wait(min(PLANNER_GRACE_S, max(0.0, deadline - time.monotonic()))):
+        # the planning processes hold only caches (roadmaps): a build under way must not
+        # hold the exit up (the pool's shutdown waits for it)
+        for child in multiprocessing.active_children():
+            child.kill()
     if not done.wait(max(0.0, deadline - time.monotonic())):
         _force_exit("still starting" if not started.is_set() else "the stop did not finish")
     LOG.info("stopped")
