@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -108,7 +109,7 @@ class RuleNode:
         )
         self.queries: list[tuple[str, int]] = []
         self.estop_puts: list[bytes] = []
-        self._decls = [
+        self._decls: list[Any] = [
             self.session.declare_queryable(f"{PREFIX}/{n}", self._answer(n))
             for n in (*OPERATOR_COMMANDS, "state", "estop")
         ]
@@ -204,7 +205,8 @@ def test_a_client_without_certificate_cannot_connect(
 ) -> None:
     node, d, endpoint = rule_node
     n = len(node.queries)
-    for cfg in (client_config(d, "anon", endpoint, cert=False), None):
+    configs: list[Path | None] = [client_config(d, "anon", endpoint, cert=False), None]
+    for cfg in configs:
         with pytest.raises(ServiceError) as err:
             SaroaClient(endpoint if cfg is None else None, zenoh_config=cfg, timeout_s=3.0)
         assert err.value.error == "unreachable"
