@@ -224,6 +224,8 @@ def test_settings_errors_name_the_field_and_the_reason(
 
 
 HOST_STALL = [
+    r"No SDO response",
+    r"heartbeat lost",
     r"feedback age [\d.]+ s > ",
     r"feedback [\d.]+ ms old > ",
     r"control cycle [\d.]+ ms late > ",
