@@ -37,6 +37,8 @@ from service.settings import load_settings
 from service.zenoh_edge import open_session
 
 HOST_STALL = [
+    r"No SDO response",
+    r"heartbeat lost",
     r"control cycle [\d.]+ ms late > ",
     r"feedback [\d.]+ ms old > ",
     r"feedback age [\d.]+ s > ",
@@ -391,9 +393,12 @@ def test_forged_final_is_not_believed_without_access_control(tmp_path: Path) -> 
             out: dict[str, object] = {}
 
             def follow() -> None:
-                out["result"] = op.execute_and_wait(
-                    api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm=FAR)))
-                )
+                try:
+                    out["result"] = op.execute_and_wait(
+                        api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm=FAR)))
+                    )
+                except ServiceError as exc:  # e.g. refused after a host stall: say why
+                    out["error"] = str(exc)
                 out["state_then"] = svc.snapshot().operating_state
 
             t = threading.Thread(target=follow)
@@ -410,6 +415,7 @@ def test_forged_final_is_not_believed_without_access_control(tmp_path: Path) -> 
             returned_early = not t.is_alive()
             op.command("cancel")
             t.join(30.0)
+            assert "error" not in out, out["error"]
             assert not returned_early, f"believed a forged final: {out}"
             _resp, final = out["result"]  # type: ignore[misc]
             assert final is not None and final.reason != FORGED["reason"]
