@@ -85,7 +85,7 @@ from service.planning_job import BadInput, PlanningContext
 from service.recording import OperationRecorder
 from service.settings import ServiceSettings
 from service.streamer import merge_summaries
-from service.zenoh_edge import open_session
+from service.zenoh_edge import open_service_session
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger("saroa.service")
@@ -301,9 +301,7 @@ class SaroaService:
             raise RuntimeError(f"the control process did not start: {res.reason}")
         self._status = self._fresh_status(time.monotonic())
         self.life = _initial_life(self._status)
-        self.session = open_session(
-            mode=s.mode, listen=[s.listen] if s.mode == "peer" else [], connect=s.connect
-        )
+        self.session = open_service_session(s)
         for name in QUERYABLES:
             self._decls.append(
                 self.session.declare_queryable(f"{self.prefix}/{name}", self._on_query(name))
@@ -334,7 +332,7 @@ class SaroaService:
         interface = s.bus.interface
         simulated = s.bus.simulated_arm and interface == "virtual"
         return ControlConfig(
-            run_dir=str(s.journal_path.parent),
+            run_dir=str(s.data_dir),
             monitor=MonitorSpec("bladder", tip_speed_max_mm_s=s.tip_speed_max_mm_s),
             rate_hz=s.rate_hz,
             interface="unixcan" if interface == "virtual" else interface,

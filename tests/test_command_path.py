@@ -241,7 +241,10 @@ def test_finding_7_a_full_journal_disk_faults_the_service_and_refuses_moves(tmp_
     with _tiny_fs(tmp_path / "jfs", "256k") as jdir:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         s = load_settings(
-            listen=endpoint, recordings_dir=tmp_path / "rec", journal_path=jdir / "j.jsonl"
+            listen=endpoint,
+            data_dir=tmp_path,
+            recordings_dir=tmp_path / "rec",
+            journal_path=jdir / "j.jsonl",
         )
         svc = SaroaService(s)
         svc.start()
@@ -273,7 +276,12 @@ def test_finding_7_a_full_recordings_disk_is_named_in_the_final(tmp_path: Path) 
     ``recording: null``, with no reason. Now the final says the recording failed, and why."""
     with _tiny_fs(tmp_path / "rfs", "64k") as rdir:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        s = load_settings(listen=endpoint, recordings_dir=rdir, journal_path=tmp_path / "j.jsonl")
+        s = load_settings(
+            listen=endpoint,
+            data_dir=tmp_path,
+            recordings_dir=rdir,
+            journal_path=tmp_path / "j.jsonl",
+        )
         svc = SaroaService(s)
         svc.start()
         try:

@@ -43,7 +43,9 @@ def free_port() -> int:
 
 def _start_service(d: Path) -> tuple[SaroaService, str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    s = load_settings(listen=endpoint, recordings_dir=d / "rec", journal_path=d / "j.jsonl")
+    s = load_settings(
+        listen=endpoint, data_dir=d, recordings_dir=d / "rec", journal_path=d / "j.jsonl"
+    )
     svc = SaroaService(s)
     svc.start()
     assert svc.worker is not None
@@ -682,7 +684,7 @@ def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "saroa.toml"
     cfg.write_text(
-        f'listen = "{endpoint}"\nrecordings_dir = "{tmp_path / "rec"}"\n'
+        f'listen = "{endpoint}"\ndata_dir = "{tmp_path}"\nrecordings_dir = "{tmp_path / "rec"}"\n'
         f'journal_path = "{tmp_path / "journal.jsonl"}"\n'
     )
     log = tmp_path / "serve.log"
