@@ -34,6 +34,7 @@ class JointSpec(BaseModel):
     max_deg: float
     vel_max_deg_s: float = Field(gt=0)
     acc_max_deg_s2: float = Field(gt=0)
+    jerk_max_deg_s3: float = Field(gt=0)
 
     @model_validator(mode="after")
     def _ordered(self) -> JointSpec:
@@ -106,6 +107,11 @@ class RobotDescription(BaseModel):
     def qdd_max_rad_s2(self) -> FloatArray:
         """Acceleration limits, shape (5,), rad/s^2."""
         return np.radians([j.acc_max_deg_s2 for j in self.joints])
+
+    @cached_property
+    def qddd_max_rad_s3(self) -> FloatArray:
+        """Jerk limits, shape (5,), rad/s^3."""
+        return np.radians([j.jerk_max_deg_s3 for j in self.joints])
 
 
 def load_robot(path: str | Path | None = None) -> RobotDescription:

@@ -87,6 +87,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
+from planning import jerk_timing
 from planning.kinematics import SaroaKinematics
 from planning.robot import JOINT_NAMES, RobotDescription
 
@@ -138,6 +139,9 @@ RATIO_TOL = 1e-6
 SOLVER_MARGIN = 0.995
 """TOPPRA runs on the user-scaled rate limits times this (headroom between gridpoints)."""
 MAX_ATTEMPTS = 6
+JERK_SOLVER_MARGIN = 0.98
+"""The jerk-limited profile is built for the jerk limits times this: its LP imposes them at
+three points per stage, the verification at every control period."""
 
 _FD_STEP = 1e-6  # central-difference step for the tip derivative (rad of q, or s of time)
 _UNBOUNDED_X = 1e12  # "no bound" on sigma-dot^2 (the path parameter is normalised to [0, 1])
@@ -161,14 +165,16 @@ class JointLimits:
     q_max_rad: float
     qd_max_rad_s: float
     qdd_max_rad_s2: float
+    qddd_max_rad_s3: float
 
     def to_json(self) -> dict[str, float]:
-        """The four limits by name."""
+        """The five limits by name."""
         return {
             "q_min_rad": self.q_min_rad,
             "q_max_rad": self.q_max_rad,
             "qd_max_rad_s": self.qd_max_rad_s,
             "qdd_max_rad_s2": self.qdd_max_rad_s2,
+            "qddd_max_rad_s3": self.qddd_max_rad_s3,
         }
 
 
@@ -177,15 +183,21 @@ class LimitRatios:
     """Worst sampled value over its limit (the *used*, scaled limit); <= 1 means within.
 
     ``qd`` and ``qdd``: per joint (5,), ``max |qd_j| / qd_max_j`` and ``max |qdd_j| /
-    qdd_max_j``; ``tip_speed``: ``max |dx/dt| / tip_speed_max_mm_s`` (after scaling).
+    qdd_max_j``; ``qddd``: per joint, the largest jerk at the control period over
+    ``qddd_max_j``: the steps of the sampled acceleration over ``T`` (what a drive sees), and
+    for a jerk-limited trajectory also the jerk at the samples and the positions' third
+    differences over ``T^3``; ``tip_speed``: ``max |dx/dt| / tip_speed_max_mm_s`` (after
+    scaling).
     """
 
     qd: tuple[float, ...]
     qdd: tuple[float, ...]
     tip_speed: float
+    qddd: tuple[float, ...] = (0.0,) * 5
 
     def to_json(self) -> dict[str, object]:
-        """``{"qd": [5], "qdd": [5], "tip_speed": float}`` (a non-finite ratio becomes None)."""
+        """``{"qd": [5], "qdd": [5], "qddd": [5], "tip_speed": float}`` (a non-finite ratio
+        becomes None)."""
 
         def fin(v: float) -> float | None:
             return v if math.isfinite(v) else None
@@ -193,6 +205,7 @@ class LimitRatios:
         return {
             "qd": [fin(v) for v in self.qd],
             "qdd": [fin(v) for v in self.qdd],
+            "qddd": [fin(v) for v in self.qddd],
             "tip_speed": fin(self.tip_speed),
         }
 
@@ -242,22 +255,32 @@ class Trajectory:
         return self.status == TimingStatus.SUCCESS
 
     def to_json(self) -> dict[str, object]:
-        """A JSON-ready dict (plain lists and floats, no NaN) with exactly the keys
-        ``duration_s, control_period_s, t_s, q_rad, qd_rad_s, qdd_rad_s2, limit_ratios,
-        limits_used, status, reason``. ``limit_ratios`` is ``{"qd": [5], "qdd": [5],
-        "tip_speed": float}`` or None; ``limits_used`` a list of five dicts."""
-        return {
-            "duration_s": float(self.duration_s),
-            "control_period_s": float(self.control_period_s),
-            "t_s": self.t_s.tolist(),
-            "q_rad": self.q_rad.tolist(),
-            "qd_rad_s": self.qd_rad_s.tolist(),
-            "qdd_rad_s2": self.qdd_rad_s2.tolist(),
-            "limit_ratios": None if self.limit_ratios is None else self.limit_ratios.to_json(),
-            "limits_used": [lim.to_json() for lim in self.limits_used],
-            "status": self.status.value,
-            "reason": self.reason,
-        }
+        """:func:`trajectory_json` of this trajectory."""
+        return trajectory_json(self)
+
+
+def trajectory_json(traj: Trajectory) -> dict[str, object]:
+    """The ``trajectory`` object of ``saroa plan --json`` and of the service's plan reply.
+
+    A JSON-ready dict (plain lists and floats, no NaN) with exactly the keys ``duration_s,
+    control_period_s, t_s, q_rad, qd_rad_s, qdd_rad_s2, limit_ratios, limits_used, status,
+    reason``: ``t_s`` (K,) s, ``q_rad`` / ``qd_rad_s`` / ``qdd_rad_s2`` (K, 5) lists,
+    ``limit_ratios`` ``{"qd": [5], "qdd": [5], "qddd": [5], "tip_speed": float}`` or None,
+    ``limits_used`` five ``{"q_min_rad", "q_max_rad", "qd_max_rad_s", "qdd_max_rad_s2",
+    "qddd_max_rad_s3"}``. One builder, so the CLI and the service cannot drift apart.
+    """
+    return {
+        "duration_s": float(traj.duration_s),
+        "control_period_s": float(traj.control_period_s),
+        "t_s": traj.t_s.tolist(),
+        "q_rad": traj.q_rad.tolist(),
+        "qd_rad_s": traj.qd_rad_s.tolist(),
+        "qdd_rad_s2": traj.qdd_rad_s2.tolist(),
+        "limit_ratios": None if traj.limit_ratios is None else traj.limit_ratios.to_json(),
+        "limits_used": [lim.to_json() for lim in traj.limits_used],
+        "status": traj.status.value,
+        "reason": traj.reason,
+    }
 
 
 # --------------------------------------------------------------------------- toppra
@@ -303,6 +326,7 @@ class _Path:
     spline: CubicSpline
     d1: CubicSpline
     d2: CubicSpline
+    d3: CubicSpline
     sigma: FloatArray  # knots (n,)
     q_first: FloatArray
     q_last: FloatArray
@@ -316,7 +340,7 @@ class _Path:
         return np.array([0.0, 1.0])
 
     def __call__(self, ss: ArrayLike, order: int = 0) -> FloatArray:
-        fn = (self.spline, self.d1, self.d2)[order]
+        fn = (self.spline, self.d1, self.d2, self.d3)[order]
         return np.asarray(fn(ss), dtype=np.float64)
 
 
@@ -374,6 +398,7 @@ class _Samples:
     qd: FloatArray
     qdd: FloatArray
     tip_speed: FloatArray
+    qddd: FloatArray  # jerk at the samples (jerk-limited), or the acceleration steps over T
 
 
 def _smooth_vel(tau: FloatArray) -> FloatArray:
@@ -651,6 +676,32 @@ def _solve(
     return _Profile(grid, x), ""
 
 
+def _jerk_law(
+    profile: _Profile,
+    path: _Path,
+    tip: _Tip,
+    vel: FloatArray,
+    acc: FloatArray,
+    jerk: FloatArray,
+    tip_max: float,
+    period: float,
+) -> tuple[jerk_timing.TimeLaw | None, str]:
+    """The jerk-limited time law under TOPPRA's profile (:mod:`planning.jerk_timing`)."""
+    grid, x = profile.grid, profile.x
+
+    def x_toppra(sig: FloatArray) -> FloatArray:
+        return np.asarray(np.interp(sig, grid, x), dtype=np.float64)  # x is linear per stage
+
+    def x_upper(sig: FloatArray) -> FloatArray:
+        return _rate_bound(path, tip, vel, tip_max, sig)
+
+    lim = jerk_timing.Limits(vel, acc, jerk)
+    jp, why = jerk_timing.jerk_profile(path, lim, x_upper, x_toppra)
+    if jp is None:
+        return None, why
+    return jerk_timing.sample(jp, period), ""
+
+
 def _sample(profile: _Profile, path: _Path, tip: _Tip, period: float) -> _Samples:
     """Sample the constant-acceleration parametrisation at ``k * period``, dilated to fit."""
     g, x = profile.grid, profile.x
@@ -678,7 +729,25 @@ def _sample(profile: _Profile, path: _Path, tip: _Tip, period: float) -> _Sample
     qdd = (d2 * (sd * sd)[:, None] + d1 * ui[:, None]) / (k * k)
     qd[-1] = 0.0
     speed = tip.speed(path, sigma, q, qd, sd / k)
-    return _Samples(t_out, sigma, sd / k, q, qd, qdd, speed)
+    steps = np.zeros_like(qdd)
+    steps[:-1] = np.diff(qdd, axis=0) / period
+    return _Samples(t_out, sigma, sd / k, q, qd, qdd, speed, steps)
+
+
+def _sample_jerk(law: jerk_timing.TimeLaw, path: _Path, tip: _Tip) -> _Samples:
+    """Positions and their derivatives along the path at the time law's samples (the
+    third-order chain rule: jerk = q'(s) s_ddd + 3 q''(s) s_d s_dd + q_3(s) s_d^3)."""
+    s, sd, sdd, sddd = law.sigma, law.sd, law.sdd, law.sddd
+    q = path(s)
+    q[0], q[-1] = path.q_first, path.q_last
+    d1, d2, d3 = path(s, 1), path(s, 2), path(s, 3)
+    qd = d1 * sd[:, None]
+    qdd = d2 * (sd * sd)[:, None] + d1 * sdd[:, None]
+    qddd = d3 * (sd**3)[:, None] + 3.0 * d2 * (sd * sdd)[:, None] + d1 * sddd[:, None]
+    for arr in (qd, qdd):
+        arr[[0, -1]] = 0.0  # phi' = phi'' = 0 at both ends: exactly at rest, no acceleration
+    speed = tip.speed(path, s, q, qd, sd)
+    return _Samples(law.t_s, s, sd, q, qd, qdd, speed, qddd)
 
 
 @dataclass(frozen=True)
@@ -688,6 +757,22 @@ class _Check:
     qdd_ratio: FloatArray
     reason: str  # empty when every limit holds
     position: bool  # the breach is a position limit (retiming cannot help)
+    qddd_ratio: FloatArray = field(default_factory=lambda: np.zeros(5))
+
+
+def _jerk_measures(smp: _Samples, period: float, enforced: bool) -> FloatArray:
+    """(K, 5) the jerk at the control period: the acceleration steps over ``T``; when the
+    timing is jerk-limited also the jerk at the samples and the positions' third differences
+    over ``T^3`` (each the largest of the three at its sample)."""
+    steps = np.zeros_like(smp.qdd)
+    if smp.qdd.shape[0] > 1:
+        steps[1:] = np.diff(smp.qdd, axis=0) / period
+    if not enforced:
+        return np.abs(steps)
+    third = np.zeros_like(smp.q)
+    if smp.q.shape[0] > 3:
+        third[2:-1] = np.diff(smp.q, 3, axis=0) / period**3
+    return np.asarray(np.maximum(np.maximum(np.abs(steps), np.abs(third)), np.abs(smp.qddd)))
 
 
 def _verify(
@@ -697,13 +782,20 @@ def _verify(
     vel: FloatArray,
     acc: FloatArray,
     tip_max: float,
+    jerk: FloatArray,
+    period: float,
+    jerk_enforced: bool,
 ) -> _Check:
     qd_r = np.max(np.abs(smp.qd), axis=0) / vel
     qdd_r = np.max(np.abs(smp.qdd), axis=0) / acc
+    jm = _jerk_measures(smp, period, jerk_enforced)
+    qddd_r = np.max(jm, axis=0) / jerk
     tip_r = float(np.max(smp.tip_speed) / tip_max) if math.isfinite(tip_max) else 0.0
     if not math.isfinite(tip_r):  # pragma: no cover - the tip function was probed finite
         tip_r = math.inf
-    ratios = LimitRatios(tuple(map(float, qd_r)), tuple(map(float, qdd_r)), tip_r)
+    ratios = LimitRatios(
+        tuple(map(float, qd_r)), tuple(map(float, qdd_r)), tip_r, tuple(map(float, qddd_r))
+    )
     out = (smp.q < lo) | (smp.q > hi)
     if out.any():
         k, j = np.argwhere(out)[0]
@@ -714,11 +806,11 @@ def _verify(
             f"{lim:.6f} rad ({np.degrees(lim):.1f} deg) at t = {smp.t[k]:.3f} s "
             "(the spline through the samples leaves the joint range)"
         )
-        return _Check(ratios, qd_r, qdd_r, why, True)
-    for name, arr, lim, unit in (
-        ("velocity", smp.qd, vel, "rad/s"),
-        ("acceleration", smp.qdd, acc, "rad/s^2"),
-    ):
+        return _Check(ratios, qd_r, qdd_r, why, True, qddd_r)
+    rates = [("velocity", smp.qd, vel, "rad/s"), ("acceleration", smp.qdd, acc, "rad/s^2")]
+    if jerk_enforced:
+        rates.append(("jerk", jm, jerk, "rad/s^3"))
+    for name, arr, lim, unit in rates:
         r = np.abs(arr) / lim
         if r.max() > 1.0 + RATIO_TOL:
             k, j = np.unravel_index(int(np.argmax(r)), r.shape)
@@ -726,15 +818,15 @@ def _verify(
                 f"{JOINT_NAMES[j]} {name} {abs(arr[k, j]):.6f} {unit} exceeds its limit "
                 f"{lim[j]:.6f} {unit} at t = {smp.t[k]:.3f} s"
             )
-            return _Check(ratios, qd_r, qdd_r, why, False)
+            return _Check(ratios, qd_r, qdd_r, why, False, qddd_r)
     if tip_r > 1.0 + RATIO_TOL:
         k = int(np.argmax(smp.tip_speed))
         why = (
             f"tip speed {smp.tip_speed[k]:.4f} mm/s exceeds its limit {tip_max:.4f} mm/s "
             f"at t = {smp.t[k]:.3f} s"
         )
-        return _Check(ratios, qd_r, qdd_r, why, False)
-    return _Check(ratios, qd_r, qdd_r, "", False)
+        return _Check(ratios, qd_r, qdd_r, why, False, qddd_r)
+    return _Check(ratios, qd_r, qdd_r, "", False, qddd_r)
 
 
 def _resolution_error(sig: FloatArray, qk: FloatArray) -> tuple[float, int] | None:
@@ -774,8 +866,9 @@ def time_parameterize(
     path_tolerance_rad: float = PATH_TOLERANCE_RAD,
     min_length_rad: float = MIN_LENGTH_RAD,
     max_attempts: int = MAX_ATTEMPTS,
+    jerk_limited: bool = True,
 ) -> Trajectory:
-    """Time-optimal rest-to-rest timing of a dense five-joint path, verified at the samples.
+    """Jerk-limited rest-to-rest timing of a dense five-joint path, verified at the samples.
 
     ``q5d_rad``: (M, 5) rad, the path's samples in order (``PlanResult.q_rad``: ``q1..q3``
     and the pivot's ``q4 = f, q5 = g``). ``robot``: limits (``q_min_rad`` ... (5,)).
@@ -787,8 +880,12 @@ def time_parameterize(
     (0, 1] scale the joint velocity (and the tip speed) and joint acceleration limits;
     ``tip_speed_max_mm_s`` > 0 mm/s (``math.inf`` disables it, see
     :data:`TIP_SPEED_MAX_MM_S`); ``gridpoints`` uniform TOPPRA stages in [10, 5000];
-    ``ramp_time_s`` in [0, 2] s the shortest smooth start/stop ramp (0: none, TOPPRA's steps);
-    ``path_tolerance_rad`` > 0; ``min_length_rad`` >= 0; ``max_attempts`` in [1, 20].
+    ``ramp_time_s`` in [0, 2] s the shortest smooth start/stop ramp of TOPPRA alone (0: none,
+    TOPPRA's steps); ``path_tolerance_rad`` > 0; ``min_length_rad`` >= 0; ``max_attempts``
+    in [1, 20]. ``jerk_limited`` (the default): the robot's jerk limits
+    (``qddd_max_rad_s3``, scaled by ``acceleration_scaling``) hold too, under TOPPRA's
+    profile (:mod:`planning.jerk_timing`); False gives TOPPRA alone with its tapered ends, a
+    peer for comparison whose jerk the safety preflight rejects.
     Raises ``ValueError`` for parameters out of range; every outcome for the path itself is a
     :class:`Trajectory` (see the module docstring for the statuses).
     """
@@ -816,9 +913,11 @@ def time_parameterize(
     lo, hi = robot.q_min_rad, robot.q_max_rad
     vel = robot.qd_max_rad_s * vs
     acc = robot.qdd_max_rad_s2 * acs
+    jerk = robot.qddd_max_rad_s3 * acs
     tip_max = tip_lim * vs
     limits = tuple(
-        JointLimits(float(lo[j]), float(hi[j]), float(vel[j]), float(acc[j])) for j in range(5)
+        JointLimits(float(lo[j]), float(hi[j]), float(vel[j]), float(acc[j]), float(jerk[j]))
+        for j in range(5)
     )
 
     def result(status: TimingStatus, reason: str, **kw: Any) -> Trajectory:
@@ -889,7 +988,7 @@ def time_parameterize(
             qd_rad_s=np.zeros((1, 5)),
             qdd_rad_s2=np.zeros((1, 5)),
             duration_s=0.0,
-            limit_ratios=LimitRatios((0.0,) * 5, (0.0,) * 5, 0.0),
+            limit_ratios=LimitRatios((0.0,) * 5, (0.0,) * 5, 0.0, (0.0,) * 5),
         )
     if length < min_length_rad:
         return result(
@@ -914,7 +1013,15 @@ def time_parameterize(
     sig /= sig[-1]
     sig[-1] = 1.0
     spline = CubicSpline(sig, qk, bc_type="not-a-knot")
-    path = _Path(spline, spline.derivative(), spline.derivative(2), sig, q[0].copy(), q[-1].copy())
+    path = _Path(
+        spline,
+        spline.derivative(),
+        spline.derivative(2),
+        spline.derivative(3),
+        sig,
+        q[0].copy(),
+        q[-1].copy(),
+    )
     resolved = _resolution_error(sig, qk)
     if resolved is not None and resolved[0] > path_tolerance_rad:
         err, i = resolved
@@ -938,12 +1045,14 @@ def time_parameterize(
     # ---- TOPPRA with back-off, verified at the control period
     tp = _toppra()
     vel_i, acc_i, tip_i = vel * SOLVER_MARGIN, acc * SOLVER_MARGIN, tip_max * SOLVER_MARGIN
+    jerk_i = jerk * JERK_SOLVER_MARGIN
     n_grid = int(gridpoints)
     grid_tries = 0
     last_ratios: LimitRatios | None = None
     why = ""
+    ramps = 0.0 if jerk_limited else float(ramp_time_s)  # TOPPRA bounds the jerk-limited one
     for attempt in range(1, int(max_attempts) + 1):
-        profile, why = _solve(tp, path, tip_model, vel_i, acc_i, tip_i, n_grid, ramp_time_s)
+        profile, why = _solve(tp, path, tip_model, vel_i, acc_i, tip_i, n_grid, ramps)
         if profile is None:
             if grid_tries < 2 and attempt < max_attempts:
                 grid_tries += 1
@@ -955,17 +1064,29 @@ def time_parameterize(
                 limit_ratios=last_ratios,
                 attempts=attempt,
             )
-        smp = _sample(profile, path, tip_model, period)
+        if jerk_limited:
+            law, why = _jerk_law(profile, path, tip_model, vel_i, acc_i, jerk_i, tip_i, period)
+            if law is None:
+                return result(
+                    TimingStatus.INFEASIBLE,
+                    f"no jerk-limited time parameterisation: {why}",
+                    limit_ratios=last_ratios,
+                    attempts=attempt,
+                )
+            smp = _sample_jerk(law, path, tip_model)
+            how = f"jerk-limited under TOPPRA's {profile.grid.size}-gridpoint profile"
+        else:
+            smp = _sample(profile, path, tip_model, period)
+            how = f"TOPPRA alone, {profile.grid.size} gridpoints"
         clipped = np.clip(smp.q, lo, hi)
         if np.max(np.abs(clipped - smp.q)) <= POSITION_CLIP_RAD:
             smp = dataclasses.replace(smp, q=clipped)
-        chk = _verify(smp, lo, hi, vel, acc, tip_max)
+        chk = _verify(smp, lo, hi, vel, acc, tip_max, jerk, period, jerk_limited)
         last_ratios = chk.ratios
         if not chk.reason:
             return result(
                 TimingStatus.SUCCESS,
-                f"timed: {smp.t[-1]:.3f} s, {smp.t.size} samples, {profile.grid.size} "
-                f"gridpoints, {attempt} attempt(s)",
+                f"timed: {smp.t[-1]:.3f} s, {smp.t.size} samples, {how}, {attempt} attempt(s)",
                 t_s=smp.t,
                 q_rad=smp.q,
                 qd_rad_s=smp.qd,
@@ -980,8 +1101,17 @@ def time_parameterize(
         # targeted back-off: tighten what broke
         over_v = chk.qd_ratio > 1.0 + RATIO_TOL
         over_a = chk.qdd_ratio > 1.0 + RATIO_TOL
-        vel_i = np.where(over_v, vel_i * np.minimum(0.97, 0.99 / chk.qd_ratio), vel_i)
-        acc_i = np.where(over_a, acc_i * np.minimum(0.97, 0.99 / chk.qdd_ratio), acc_i)
+        vel_i = np.where(
+            over_v, vel_i * np.minimum(0.97, 0.99 / np.maximum(chk.qd_ratio, 1e-12)), vel_i
+        )
+        acc_i = np.where(
+            over_a, acc_i * np.minimum(0.97, 0.99 / np.maximum(chk.qdd_ratio, 1e-12)), acc_i
+        )
+        if jerk_limited:
+            over_j = chk.qddd_ratio > 1.0 + RATIO_TOL
+            jerk_i = np.where(
+                over_j, jerk_i * np.minimum(0.97, 0.99 / np.maximum(chk.qddd_ratio, 1e-12)), jerk_i
+            )
         if chk.ratios.tip_speed > 1.0 + RATIO_TOL:
             tip_i *= min(0.97, 0.99 / chk.ratios.tip_speed)
     return result(

@@ -84,6 +84,7 @@ def assert_within_limits(traj: Trajectory, k: SaroaKinematics, tol: float = 1e-6
     assert np.all(traj.q_rad >= q_min - 1e-9) and np.all(traj.q_rad <= q_max + 1e-9)
     assert np.all(np.abs(traj.qd_rad_s) <= qd_max * (1 + tol))
     assert np.all(np.abs(traj.qdd_rad_s2) <= qdd_max * (1 + tol))
+    assert_jerk_limited(traj, tol)
     # chord speed between samples never exceeds the limit (it averages the true speed)
     assert np.all(tip_speed_fd(k, traj) <= traj.tip_speed_max_mm_s * (1 + 1e-4))
     assert traj.limit_ratios is not None
@@ -97,6 +98,24 @@ def assert_within_limits(traj: Trajectory, k: SaroaKinematics, tol: float = 1e-6
     assert np.all(np.abs(fd - traj.qd_rad_s[1:-1]) <= 0.5 * dt * qdd_max + 1e-9)
     # starts and ends at rest
     assert np.all(traj.qd_rad_s[0] == 0) and np.all(traj.qd_rad_s[-1] == 0)
+
+
+def assert_jerk_limited(traj: Trajectory, tol: float = 1e-6) -> None:
+    """The jerk at the control period, from the returned arrays alone: the planned
+    accelerations' steps over T, and the positions' third differences over T^3 (each a mean
+    of the continuous jerk over one or three periods), within ``qddd_max_rad_s3``."""
+    jmax = np.array([j.qddd_max_rad_s3 for j in traj.limits_used])
+    dt = traj.control_period_s
+    if traj.t_s.size > 1:
+        step = np.abs(np.diff(traj.qdd_rad_s2, axis=0)) / dt
+        assert np.all(step <= jmax * (1 + tol)), np.max(step / jmax, axis=0)
+    if traj.t_s.size > 3:
+        third = np.abs(np.diff(traj.q_rad, 3, axis=0)) / dt**3
+        assert np.all(third <= jmax * (1 + 1e-3)), np.max(third / jmax, axis=0)
+    # at rest, with zero acceleration, at both ends: no acceleration step at start or stop
+    assert np.all(traj.qdd_rad_s2[0] == 0) and np.all(traj.qdd_rad_s2[-1] == 0)
+    assert traj.limit_ratios is not None
+    assert max(traj.limit_ratios.qddd) <= 1 + tol
 
 
 def assert_tapered(traj: Trajectory, fraction: float = 0.05) -> None:
@@ -254,9 +273,11 @@ def test_acceleration_ramps_at_both_ends(scene_paths: dict[str, FloatArray]) -> 
     k = kin()
     qdd_max = robot().qdd_max_rad_s2
     tapered = time_parameterize(q, robot(), k, tip_speed_max_mm_s=math.inf)
-    abrupt = time_parameterize(q, robot(), k, tip_speed_max_mm_s=math.inf, ramp_time_s=0.0)
+    abrupt = time_parameterize(
+        q, robot(), k, tip_speed_max_mm_s=math.inf, ramp_time_s=0.0, jerk_limited=False
+    )
     assert_tapered(tapered, fraction=0.03)
-    # without the ramps TOPPRA starts with a step to (nearly) full acceleration
+    # TOPPRA alone without its ramps starts with a step to (nearly) full acceleration
     assert np.max(np.abs(abrupt.qdd_rad_s2[0]) / qdd_max) > 0.5
     # the ramp climbs in small steps over the first ~0.3 s instead
     n = int(0.3 / tapered.control_period_s)
@@ -422,13 +443,35 @@ def test_json_has_exactly_the_keys(scene_paths: dict[str, FloatArray]) -> None:
     back = json.loads(text)
     assert back["status"] == "success"
     assert len(back["t_s"]) == len(back["q_rad"]) == traj.t_s.size
-    assert set(back["limit_ratios"]) == {"qd", "qdd", "tip_speed"}
+    assert set(back["limit_ratios"]) == {"qd", "qdd", "qddd", "tip_speed"}
     assert len(back["limits_used"]) == 5
-    assert set(back["limits_used"][0]) == {
-        "q_min_rad",
-        "q_max_rad",
-        "qd_max_rad_s",
-        "qdd_max_rad_s2",
-    }
+    for lim in back["limits_used"]:
+        assert set(lim) == {
+            "q_min_rad",
+            "q_max_rad",
+            "qd_max_rad_s",
+            "qdd_max_rad_s2",
+            "qddd_max_rad_s3",
+        }
+    assert back == timing.trajectory_json(traj)  # one builder for the CLI and the service
     with pytest.raises(ValueError):
         traj.q_rad[0, 0] = 1.0  # a value: arrays are read-only
+
+
+# --------------------------------------------------------------------------- jerk (issue 11 §3)
+
+
+@pytest.mark.parametrize("name", ["bladder", "cholecystectomy"])
+@pytest.mark.parametrize("tip_speed", [20.0, math.inf])
+def test_jerk_limit_holds_on_the_scene_paths(
+    scene_paths: dict[str, FloatArray], name: str, tip_speed: float
+) -> None:
+    """TOPPRA alone jolts (up to 240 rad/s^3 on the bladder default); the jerk-limited
+    timing keeps every joint within the robot's ``qddd_max_rad_s3`` at the control period."""
+    traj = time_parameterize(scene_paths[name], robot(), kin(name), tip_speed_max_mm_s=tip_speed)
+    assert_within_limits(traj, kin(name))
+    np.testing.assert_allclose(
+        [j.qddd_max_rad_s3 for j in traj.limits_used], robot().qddd_max_rad_s3
+    )
+    r = traj.limit_ratios
+    assert r is not None and max(r.qddd) > 0.7  # the jerk limit binds somewhere: not merely slow
