@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.interpolate import BSpline
+from scipy.interpolate import BSpline, CubicSpline
 
 from planning import timing
 from planning.kinematics import SaroaKinematics
@@ -475,3 +475,133 @@ def test_jerk_limit_holds_on_the_scene_paths(
     )
     r = traj.limit_ratios
     assert r is not None and max(r.qddd) > 0.7  # the jerk limit binds somewhere: not merely slow
+
+
+def independent_path_spline(q: FloatArray) -> CubicSpline:
+    """The path the timing follows, rebuilt here from its definition (module docstring):
+    duplicates dropped, the rest joined by a not-a-knot cubic spline over their chord length
+    normalised to [0, 1]."""
+    keep = [0]
+    acc = 0.0
+    seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    for i in range(1, q.shape[0]):
+        acc += seg[i - 1]
+        if acc > timing.DUPLICATE_TOL_RAD:
+            keep.append(i)
+            acc = 0.0
+    keep[-1] = q.shape[0] - 1
+    qk = q[keep]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(qk, axis=0), axis=1))])
+    return CubicSpline(s / s[-1], qk, bc_type="not-a-knot")
+
+
+def path_parameters(spline: CubicSpline, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """For each sample (K, 5), the nearest path parameter and the distance to the path (a
+    dense table, then Gauss-Newton on |q(s) - q_k|^2)."""
+    table = np.linspace(0.0, 1.0, 20001)
+    pts = spline(table)
+    d1, d2 = spline.derivative(), spline.derivative(2)
+    from scipy.spatial import cKDTree
+
+    s = table[cKDTree(pts).query(q)[1]]
+    for _ in range(8):
+        r = spline(s) - q
+        g = np.einsum("ij,ij->i", r, d1(s))
+        hss = np.einsum("ij,ij->i", d1(s), d1(s)) + np.einsum("ij,ij->i", r, d2(s))
+        s = np.clip(s - g / np.maximum(hss, 1e-30), 0.0, 1.0)
+    return s, np.linalg.norm(spline(s) - q, axis=1)
+
+
+@settings(
+    max_examples=8,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n_ctrl=st.integers(4, 7),
+    spread=st.floats(0.05, 0.5),
+    tip_speed=st.sampled_from([20.0, math.inf]),
+)
+def test_the_timed_samples_lie_on_the_same_path(
+    seed: int, n_ctrl: int, spread: float, tip_speed: float
+) -> None:
+    """Only the timing changes, never the path: every jerk-limited sample is a point of the
+    path's spline (to 1e-9 rad), visited in order from its start to its end, the same curve
+    TOPPRA alone follows. So pivot error and clearance are the path's own."""
+    rob = robot()
+    rng = np.random.default_rng(seed)
+    lo, hi = rob.q_min_rad, rob.q_max_rad
+    centre = lo + (hi - lo) * rng.uniform(0.3, 0.7, 5)
+    q = smooth_path(np.clip(centre + rng.uniform(-spread, spread, (n_ctrl, 5)), lo, hi))
+    spline = independent_path_spline(q)
+    for jerk_limited in (True, False):
+        traj = time_parameterize(
+            q, rob, kin(), tip_speed_max_mm_s=tip_speed, jerk_limited=jerk_limited
+        )
+        assert traj.ok, traj.reason
+        s, dist = path_parameters(spline, traj.q_rad)
+        assert np.max(dist) < 1e-9, np.max(dist)
+        assert s[0] == 0.0 and s[-1] == pytest.approx(1.0, abs=1e-12)
+        assert np.all(np.diff(s) >= -1e-12)  # forward along the path, never back
+        if jerk_limited:
+            assert_within_limits(traj, kin())
+
+
+def test_a_c2_path_with_a_piecewise_constant_third_derivative() -> None:
+    """The planner's smoothing gives a C2 path whose q''' steps at its few knots (here a
+    natural cubic spline through four uneven knots, sampled densely): the jerk limit holds
+    across the steps (the timing bounds q''' by its extremes over each stage)."""
+    rob = robot()
+    c = 0.5 * (rob.q_min_rad + rob.q_max_rad)
+    knots = c + np.array(
+        [
+            [0.0] * 5,
+            [0.25, 0.1, -0.2, 0.3, 0.2],
+            [0.3, 0.35, -0.1, 0.1, 0.4],
+            [0.6, 0.2, 0.2, -0.2, 0.3],
+        ]
+    )
+    u = np.array([0.0, 0.15, 0.7, 1.0])
+    path = CubicSpline(u, knots, bc_type="natural")
+    third = path.derivative(3)(np.array([0.1, 0.4, 0.9]))
+    assert np.all(np.max(np.abs(np.diff(third, axis=0)), axis=1) > 5.0)  # it steps at the knots
+    q = path(np.linspace(0.0, 1.0, 300))
+    for tip_speed in (20.0, math.inf):
+        traj = time_parameterize(q, rob, kin(), tip_speed_max_mm_s=tip_speed)
+        assert_within_limits(traj, kin())
+        peer = time_parameterize(q, rob, kin(), tip_speed_max_mm_s=tip_speed, jerk_limited=False)
+        assert peer.limit_ratios is not None and max(peer.limit_ratios.qddd) > 3.0  # TOPPRA jolts
+        assert traj.duration_s <= 1.3 * peer.duration_s  # the duration cost stays moderate
+
+
+def test_resume_and_realignment_are_jerk_limited(scene_paths: dict[str, FloatArray]) -> None:
+    """planning.resume (the remainder of a paused move) and planning.realign (back onto the
+    pivot) time through the same jerk-limited timing."""
+    from planning.realign import plan_realignment
+    from planning.resume import plan_resume
+
+    rob, k = robot(), kin()
+    traj = time_parameterize(scene_paths["bladder"], rob, k)
+    mid = traj.t_s.size // 3
+    plan = plan_resume(
+        traj,
+        float(traj.t_s[mid]),
+        traj.q_rad[mid],
+        rob,
+        k,
+        velocity_scaling=1.0,
+        acceleration_scaling=1.0,
+        tip_speed_max_mm_s=20.0,
+    )
+    assert plan.ok and plan.trajectory is not None, plan.reason
+    assert_within_limits(plan.trajectory, k)
+    q0 = np.asarray(k.ik_one(np.asarray(load_builtin_scene("bladder").spec.default_start_mm)))
+    move = plan_realignment(q0 + np.array([0.01, -0.01, 0.01, 0.015, -0.01]), k, rob)
+    assert move.ok and move.trajectory is not None, move.reason
+    assert_within_limits(move.trajectory, k)
+    # the realignment's quarter scaling scales the jerk limit with the acceleration limit
+    np.testing.assert_allclose(
+        [j.qddd_max_rad_s3 for j in move.trajectory.limits_used], 0.25 * rob.qddd_max_rad_s3
+    )
