@@ -70,7 +70,8 @@ class TrajectoryLike(Protocol):
 
     ``t_s`` (K,) s, ``q_rad`` / ``qd_rad_s`` / ``qdd_rad_s2`` (K, 5), ``control_period_s``.
     An optional ``limits_used`` (five objects with ``q_min_rad``, ``q_max_rad``,
-    ``qd_max_rad_s``, ``qdd_max_rad_s2``) tightens the limits to the scaled ones.
+    ``qd_max_rad_s``, ``qdd_max_rad_s2`` and optionally ``qddd_max_rad_s3``) tightens the
+    limits to the scaled ones.
     """
 
     @property
@@ -156,6 +157,7 @@ class SafetyModel:
     q_max_rad: tuple[float, ...]
     qd_max_rad_s: tuple[float, ...]
     qdd_max_rad_s2: tuple[float, ...]
+    qddd_max_rad_s3: tuple[float, ...]
 
     @classmethod
     def build(cls, kin: SaroaKinematics, scene: SceneLike) -> SafetyModel:
@@ -168,6 +170,7 @@ class SafetyModel:
             q_max_rad=tuple(float(v) for v in kin.q_max_rad),
             qd_max_rad_s=tuple(float(v) for v in robot.qd_max_rad_s),
             qdd_max_rad_s2=tuple(float(v) for v in robot.qdd_max_rad_s2),
+            qddd_max_rad_s3=tuple(float(v) for v in robot.qddd_max_rad_s3),
         )
 
 
@@ -718,6 +721,7 @@ REPORT_ORDER: tuple[Check, ...] = (
     Check.END_STATE,
     Check.JOINT_VELOCITY,
     Check.JOINT_ACCELERATION,
+    Check.JOINT_JERK,
     Check.TIP_SPEED,
 )
 """Which finding a report's one-line ``reason`` names first, among equally severe ones: the
@@ -738,36 +742,43 @@ def _span(mask: NDArray[np.bool_], t_abs: FloatArray) -> str:
 
 def _used_limits(
     traj: Any, m: SafetyModel, tol: float
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, list[str]]:
-    """Effective limits: the robot's, tightened by ``traj.limits_used`` when present."""
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, list[str]]:
+    """Effective limits: the robot's, tightened by ``traj.limits_used`` when present (its
+    ``qddd_max_rad_s3`` is optional: without it the robot's jerk limit applies)."""
     q_lo, q_hi = np.array(m.q_min_rad), np.array(m.q_max_rad)
     qd, qdd = np.array(m.qd_max_rad_s), np.array(m.qdd_max_rad_s2)
+    qddd = np.array(m.qddd_max_rad_s3)
     problems: list[str] = []
     used = getattr(traj, "limits_used", None)
     if used is None or len(used) == 0:
-        return q_lo, q_hi, qd, qdd, problems
+        return q_lo, q_hi, qd, qdd, qddd, problems
     if len(used) != N_JOINTS:
         problems.append(f"limits_used has {len(used)} entries, expected {N_JOINTS}")
-        return q_lo, q_hi, qd, qdd, problems
+        return q_lo, q_hi, qd, qdd, qddd, problems
     for j, lim in enumerate(used):
         name = JOINT_NAMES[j]
         try:
             u = [float(lim.q_min_rad), float(lim.q_max_rad)]
             u += [float(lim.qd_max_rad_s), float(lim.qdd_max_rad_s2)]
+            u.append(float(getattr(lim, "qddd_max_rad_s3", qddd[j])))
         except (AttributeError, TypeError, ValueError):
             problems.append(f"limits_used[{j}] is not a joint limit")
             continue
-        if not all(math.isfinite(v) for v in u) or u[2] <= 0 or u[3] <= 0:
+        if not all(math.isfinite(v) for v in u) or min(u[2:]) <= 0:
             problems.append(f"limits_used {name} {u} not finite and positive")
             continue
-        for what, v, robot_v in (("qd_max", u[2], qd[j]), ("qdd_max", u[3], qdd[j])):
+        for what, v, robot_v in (
+            ("qd_max", u[2], qd[j]),
+            ("qdd_max", u[3], qdd[j]),
+            ("qddd_max", u[4], qddd[j]),
+        ):
             if v > robot_v * (1.0 + tol):
                 problems.append(
                     f"limits_used {name} {what} {v:.4f} exceeds the robot's {robot_v:.4f}"
                 )
         q_lo[j], q_hi[j] = max(q_lo[j], u[0]), min(q_hi[j], u[1])
-        qd[j], qdd[j] = min(qd[j], u[2]), min(qdd[j], u[3])
-    return q_lo, q_hi, qd, qdd, problems
+        qd[j], qdd[j], qddd[j] = min(qd[j], u[2]), min(qdd[j], u[3]), min(qddd[j], u[4])
+    return q_lo, q_hi, qd, qdd, qddd, problems
 
 
 def _fail(reason: str, t0_s: float, value: float = math.nan) -> PreflightReport:
@@ -794,7 +805,9 @@ def preflight(
     At every sample: NaN/inf in any array (HARD); positions within the robot's limits and the
     trajectory's ``limits_used`` (HARD); planned ``qd`` and ``qdd``, and those the positions
     imply (finite differences over the control period), within the limits with relative
-    tolerance ``rate_tolerance`` (HARD); pivot error from the full five-joint forward
+    tolerance ``rate_tolerance`` (HARD); the jerk, planned (acceleration steps over the
+    period) and implied by the positions (third differences over the period cubed), within
+    the jerk limit (HARD); pivot error from the full five-joint forward
     kinematics (HARD / WARNING); Euclidean clearance of tip and shaft to every organ and of
     the tip to the cavity wall (HARD / WARNING); tip speed between consecutive tips (SOFT);
     the start within ``start_state_tolerance_rad`` of ``measured_q_rad`` and at rest, the
@@ -853,7 +866,7 @@ def preflight(
             )
             ti = float(t_abs[i + 1])
             out.add(Check.TRAJECTORY_FORMAT, HARD, float(dts[i]), period, "s", why, t_s=ti)
-    q_lo, q_hi, qd_max, qdd_max, problems = _used_limits(traj, m, limits.rate_tolerance)
+    q_lo, q_hi, qd_max, qdd_max, qddd_max, problems = _used_limits(traj, m, limits.rate_tolerance)
     for p in problems:
         out.add(Check.TRAJECTORY_FORMAT, HARD, math.nan, math.nan, "", p)
 
@@ -890,6 +903,14 @@ def preflight(
         implied_a = np.diff(q, 2, axis=0) / period**2  # centred on sample i + 1
         rates.append((Check.JOINT_ACCELERATION, "acceleration implied by the positions",
                       implied_a, qdd_max, "rad/s^2", 1))  # fmt: skip
+    if k > 1:
+        planned_j = np.diff(qdd, axis=0) / period  # the acceleration's step into sample i + 1
+        rates.append((Check.JOINT_JERK, "planned jerk (acceleration step over the period)",
+                      planned_j, qddd_max, "rad/s^3", 1))  # fmt: skip
+    if k > 3:
+        implied_j = np.diff(q, 3, axis=0) / period**3  # samples i .. i + 3, reported at i + 2
+        rates.append((Check.JOINT_JERK, "jerk implied by the positions", implied_j,
+                      qddd_max, "rad/s^3", 2))  # fmt: skip
     for check, what, arr, lim_arr, units, offset in rates:
         ratio = np.abs(arr) / lim_arr
         ratio = np.where(np.isfinite(ratio), ratio, 0.0)

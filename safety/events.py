@@ -36,6 +36,7 @@ class Check(enum.Enum):
     JOINT_POSITION = "joint_position"
     JOINT_VELOCITY = "joint_velocity"
     JOINT_ACCELERATION = "joint_acceleration"
+    JOINT_JERK = "joint_jerk"
     PIVOT_ERROR = "pivot_error"
     ORGAN_CLEARANCE = "organ_clearance"
     TIP_SPEED = "tip_speed"
@@ -117,6 +118,8 @@ SEVERITY_TABLE: dict[Check, str] = {
     Check.JOINT_POSITION: "HARD: outside the robot's position limits (+ tolerance)",
     Check.JOINT_VELOCITY: "HARD: planned, commanded (step / dt) or measured speed over the limit",
     Check.JOINT_ACCELERATION: "HARD in preflight; SOFT on a setpoint stream (CONTROLLED_STOP)",
+    Check.JOINT_JERK: "HARD in preflight: planned (acceleration steps over the period) or "
+    "implied (position third differences over the period cubed) jerk over the limit",
     Check.PIVOT_ERROR: "HARD above the hard limit; WARNING above the warning limit",
     Check.ORGAN_CLEARANCE: "HARD below the hard limit (the setpoint is never sent); WARNING "
     "below the warning limit",
