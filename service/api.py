@@ -42,7 +42,8 @@ class PlanRequest(_Strict):
     """Plan (and, through ``execute``, run) a move of the forceps tip.
 
     ``start`` defaults to the measured state. ``plan_only`` on an inline execute request
-    plans and times without moving (as MoveIt's ``plan_only``).
+    plans and times without moving (as MoveIt's ``plan_only``). ``include_trajectory``: the
+    reply carries the timed trajectory (``PlanResponse.trajectory``), what will be executed.
     """
 
     scene: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")] = (
@@ -55,6 +56,7 @@ class PlanRequest(_Strict):
     velocity_scaling: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0
     acceleration_scaling: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0
     plan_only: bool = False
+    include_trajectory: bool = False
 
 
 class PathSample(_Strict):
@@ -77,6 +79,11 @@ class PlanResponse(_Strict):
     n_setpoints: int | None = None
     metrics: dict[str, Any] | None = None
     path: list[PathSample] = Field(default_factory=list)
+    trajectory: dict[str, Any] | None = Field(
+        None,
+        description="on request (include_trajectory): planning.timing.trajectory_json, the "
+        "samples at the control period and the limits they were verified against",
+    )
 
 
 class ExecuteRequest(_Strict):

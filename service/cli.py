@@ -74,6 +74,9 @@ def plan(
         report = plan_between(ctx, start_mm, goal_mm, planner, seed)
     except BadInput as exc:
         fail(str(exc))
+    from planning.timing import time_parameterize, trajectory_json
+
+    traj = time_parameterize(report.result.q_rad, ctx.robot, ctx.kin) if report.result.ok else None
     res = report.result
     if res.status.value in (
         "invalid_input",
@@ -84,10 +87,13 @@ def plan(
     ):
         fail(res.reason)
     out = report.to_json(ctx)
+    out["trajectory"] = None if traj is None else trajectory_json(traj)
     if as_json:
         emit_json(out)
     else:
         typer.echo(f"{res.status.value}: {res.reason}")
+        if traj is not None:
+            typer.echo(f"trajectory {traj.status.value}: {traj.reason}")
         typer.echo(
             f"planner {res.planner}, scene {ctx.scene.name}, "
             f"build {report.build_time_s * 1e3:.0f} ms, query {report.planning_time_s * 1e3:.1f} ms"
@@ -102,7 +108,7 @@ def plan(
             typer.echo(f"joint range (deg): {rng}")
             clear = ", ".join(f"{k} {v:.1f}" for k, v in m["min_clearance_mm"].items())
             typer.echo(f"min clearance (mm): {clear}")
-    if not res.ok:
+    if not res.ok or (traj is not None and not traj.ok):
         raise typer.Exit(1)
 
 
@@ -343,6 +349,7 @@ def _plan_request(
     vel: float,
     acc: float,
     plan_only: bool = False,
+    include_trajectory: bool = False,
 ) -> Any:
     from pydantic import ValidationError
 
@@ -360,6 +367,7 @@ def _plan_request(
             velocity_scaling=vel,
             acceleration_scaling=acc,
             plan_only=plan_only,
+            include_trajectory=include_trajectory,
         )
     except ValidationError as exc:
         e = exc.errors()[0]
@@ -378,13 +386,23 @@ def client_plan(
     connect: ConnectOpt = "tcp/127.0.0.1:7447",
     key_prefix: PrefixOpt = "saroa/arm1",
     as_json: JsonOpt = False,
+    trajectory: Annotated[
+        bool, typer.Option("--trajectory", help="the reply carries the timed trajectory")
+    ] = False,
 ) -> None:
     """Plan (and time) a move; prints the plan id."""
     from service.client import ServiceError
 
     try:
         req = _plan_request(
-            scene, start, goal, goal_joints, planner, velocity_scaling, acceleration_scaling
+            scene,
+            start,
+            goal,
+            goal_joints,
+            planner,
+            velocity_scaling,
+            acceleration_scaling,
+            include_trajectory=trajectory,
         )
     except BadInput as exc:
         fail(str(exc))
@@ -400,6 +418,8 @@ def client_plan(
             f"{resp.status}: {resp.reason}; plan_id {resp.plan_id}; "
             f"duration {resp.duration_s} s; planning {resp.planning_time_s * 1e3:.0f} ms"
         )
+        if resp.trajectory is not None:
+            typer.echo(f"trajectory {resp.trajectory['status']}: {resp.trajectory['reason']}")
     if resp.status != "success":
         raise typer.Exit(1)
 

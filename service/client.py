@@ -66,8 +66,11 @@ class SaroaClient:
         raw = self.call_raw(name, req.model_dump_json().encode() if req is not None else b"{}")
         return model.model_validate_json(raw)
 
-    def plan(self, req: api.PlanRequest) -> api.PlanResponse:
-        """``plan``."""
+    def plan(self, req: api.PlanRequest, *, trajectory: bool | None = None) -> api.PlanResponse:
+        """``plan``; ``trajectory=True`` asks for the timed trajectory in the reply
+        (``PlanRequest.include_trajectory``)."""
+        if trajectory is not None:
+            req = req.model_copy(update={"include_trajectory": trajectory})
         out: api.PlanResponse = self._call("plan", req, api.PlanResponse)
         return out
 

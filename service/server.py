@@ -51,7 +51,7 @@ from planning.realign import RealignStatus, plan_realignment
 from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
-from planning.timing import Trajectory
+from planning.timing import Trajectory, trajectory_json
 from safety.checks import safety_model
 from safety.events import SafetyEvent
 from safety.realign import preflight_realignment
@@ -802,6 +802,7 @@ class SaroaService:
             n_setpoints=len(traj.t_s),
             metrics=out.metrics,
             path=samples,
+            trajectory=trajectory_json(traj) if req.include_trajectory else None,
             **base,
         )
         stored = StoredPlan(
