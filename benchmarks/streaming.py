@@ -18,19 +18,23 @@ All figures come from this run on this machine; compare rows of the same run.
    The columns are explained under the table (``STREAM_NOTES``).
 2. **Bus load** at 1 Mbit/s: the cyclic traffic alone (``cia402.compute_bus_load``) and
    with all heartbeats (``CanopenConfig.bus_load``, what the driver checks).
-3. **TOPPRA** (``planning.timing.time_parameterize``) on the joint planner's paths in both
-   paper scenes: the default start/goal plus random pairs. Time per path, durations, the
-   worst limit ratios, and the largest finite-difference jerk of the sampled ``qdd`` at the
-   control period (TOPPRA has no jerk limit: its acceleration steps between samples).
-4. **Ruckig** (PyPI ruckig 0.19, community version: no intermediate waypoints) on the same
-   joint limits plus a jerk limit ``qdd_max / jerk_time_s`` (a benchmark choice; the
-   robot description has none), and no tip-speed limit (Ruckig cannot express one). Two
-   approximations of "the same motion": (a) the path cut into equal-length segments, each
-   rest-to-rest along its chord in joint space (phase synchronisation), so the motion
-   stops at every waypoint; (b) start to goal directly in joint space, not following the
-   path. Each row gives how far the motion strays: the tip's distance to the nearest path
-   sample, samples outside the free space or the joint limits (``config_codes`` on q1..q3),
-   and the pivot error (straight lines in five joints break ``q4 = f, q5 = g``).
+3. **Timing** on the joint planner's paths in both paper scenes (the default start/goal plus
+   random pairs), side by side: TOPPRA alone (``planning.timing.time_parameterize(...,
+   jerk_limited=False)``: time-optimal under velocity, acceleration and tip-speed limits,
+   tapered ends, no jerk limit: its acceleration steps between samples) and the jerk-limited
+   timing (the default: TOPPRA's profile as the upper bound, the robot description's jerk
+   limit), each with the 20 mm/s tip limit and without it. Per timing: durations (and the
+   median ratio to TOPPRA alone), the largest finite-difference jerk of the sampled ``qdd``
+   at the control period per joint, the calculation time, and the worst jerk ratio.
+4. **Ruckig** (PyPI ruckig, community version: no intermediate waypoints) on the same joint
+   limits and the robot description's jerk limit, with no tip-speed limit (Ruckig cannot
+   express one). Two approximations of "the same motion": (a) the path cut into
+   equal-length segments, each rest-to-rest along its chord in joint space (phase
+   synchronisation), so the motion stops at every waypoint; (b) start to goal directly in
+   joint space, not following the path. Each row gives how far the motion strays: the tip's
+   distance to the nearest path sample, samples outside the free space or the joint limits
+   (``config_codes`` on q1..q3), and the pivot error (straight lines in five joints break
+   ``q4 = f, q5 = g``).
 """
 
 from __future__ import annotations
@@ -473,13 +477,6 @@ class Motion:
     qdd_rad_s2: FloatArray
 
 
-def fd_jerk_max(qdd_rad_s2: FloatArray, period_s: float) -> float:
-    """Largest ``|qdd[k+1] - qdd[k]| / T`` over samples and joints, rad/s^3."""
-    if qdd_rad_s2.shape[0] < 2:
-        return 0.0
-    return float(np.max(np.abs(np.diff(qdd_rad_s2, axis=0))) / period_s)
-
-
 def ruckig_rest_to_rest(
     q_a: FloatArray, q_b: FloatArray, vmax: FloatArray, amax: FloatArray, jmax: FloatArray
 ) -> Any:
@@ -564,28 +561,49 @@ def stray(ctx: PlanningContext, path: PlanResult, q_rad: FloatArray) -> Stray:
     return Stray(float(np.max(dev)), bad, float(np.max(ctx.kin.pivot_error_mm(q_rad))))
 
 
+def fd_jerk_per_joint(qdd_rad_s2: FloatArray, period_s: float) -> FloatArray:
+    """Per joint (5,), the largest ``|qdd[k+1] - qdd[k]| / T``, rad/s^3."""
+    if qdd_rad_s2.shape[0] < 2:
+        return np.zeros(5)
+    return np.asarray(np.max(np.abs(np.diff(qdd_rad_s2, axis=0)), axis=0) / period_s)
+
+
+Row = tuple[float, FloatArray, float, Stray]  # duration s, jerk per joint, calc s, stray
+
+
 @dataclass
 class TimingRows:
-    """Per-path figures of one scene, appended path by path."""
+    """Per-path figures of one scene, appended path by path, one list per timing."""
 
-    toppra_calc_s: list[float]
-    toppra_dur_s: list[float]
-    toppra_jerk: list[float]
-    toppra_stray: list[Stray]
-    qd_ratio: list[tuple[float, ...]]
-    qdd_ratio: list[tuple[float, ...]]
-    tip_ratio: list[float]
+    rows: dict[str, list[Row]]
+    jerk_limited_ratios: list[tuple[float, ...]]
     attempts: list[int]
-    rk: dict[str, list[tuple[float, float, float, Stray]]]  # dur, jerk, calc, stray
 
 
-def timing_section(
-    pairs: int, tip_speed_max_mm_s: float, jerk_time_s: float, segments: tuple[int, ...]
-) -> None:
-    """TOPPRA on each scene's paths, Ruckig on the same limits as a peer."""
+def _timed_row(
+    ctx: PlanningContext, res: PlanResult, tip_speed: float, jerk_limited: bool
+) -> tuple[Row | None, timing.Trajectory]:
+    """Median calc time of 3 calls, with the trajectory's duration, jerk and stray."""
+    calc: list[float] = []
+    traj = None
+    for _ in range(3):
+        c0 = time.perf_counter()
+        traj = timing.time_parameterize(
+            res.q_rad, ctx.robot, ctx.kin, tip_speed_max_mm_s=tip_speed, jerk_limited=jerk_limited
+        )
+        calc.append(time.perf_counter() - c0)
+    assert traj is not None
+    if not traj.ok:
+        return None, traj
+    jerk = fd_jerk_per_joint(traj.qdd_rad_s2, traj.control_period_s)
+    return (traj.duration_s, jerk, float(np.median(calc)), stray(ctx, res, traj.q_rad)), traj
+
+
+def timing_section(pairs: int, tip_speed_max_mm_s: float, segments: tuple[int, ...]) -> None:
+    """TOPPRA alone, the jerk-limited timing and Ruckig, on each scene's paths, side by side."""
     t0 = time.perf_counter()
     timing.preload()
-    print(f"== TOPPRA timing (import toppra {time.perf_counter() - t0:.2f} s, once)")
+    print(f"== timing (import toppra {time.perf_counter() - t0:.2f} s, once)")
     period = timing.CONTROL_PERIOD_S
     for name in BUILTIN_SCENES:
         ctx = PlanningContext.open(name)
@@ -601,129 +619,94 @@ def timing_section(
         robot = ctx.robot
         vmax = np.asarray(robot.qd_max_rad_s, dtype=np.float64)
         amax = np.asarray(robot.qdd_max_rad_s2, dtype=np.float64)
-        jmax = amax / jerk_time_s
-        rows = TimingRows([], [], [], [], [], [], [], [], {})
+        jmax = np.asarray(robot.qddd_max_rad_s3, dtype=np.float64)
+        rows = TimingRows({}, [], [])
         failed: list[str] = []
+        tip = tip_speed_max_mm_s
+        variants = [
+            (f"TOPPRA alone, tip {tip:g} mm/s", tip, False),
+            (f"jerk-limited, tip {tip:g} mm/s", tip, True),
+            ("TOPPRA alone, no tip limit", np.inf, False),
+            ("jerk-limited, no tip limit", np.inf, True),
+        ]
         for i, (a, b) in enumerate(ends):
             res = plan_between(ctx, a, b, "joint", 0).result
             if not res.ok:
                 failed.append(f"pair {i} planning: {res.reason}")
                 continue
-            calc: list[float] = []
-            traj = None
-            for _ in range(3):
-                c0 = time.perf_counter()
-                traj = timing.time_parameterize(
-                    res.q_rad, robot, ctx.kin, tip_speed_max_mm_s=tip_speed_max_mm_s
-                )
-                calc.append(time.perf_counter() - c0)
-            assert traj is not None
-            if not traj.ok or traj.limit_ratios is None:
-                failed.append(f"pair {i} timing: {traj.reason}")
-                continue
-            rows.toppra_calc_s.append(float(np.median(calc)))
-            rows.toppra_dur_s.append(traj.duration_s)
-            rows.toppra_jerk.append(fd_jerk_max(traj.qdd_rad_s2, period))
-            rows.toppra_stray.append(stray(ctx, res, traj.q_rad))
-            rows.qd_ratio.append(traj.limit_ratios.qd)
-            rows.qdd_ratio.append(traj.limit_ratios.qdd)
-            rows.tip_ratio.append(traj.limit_ratios.tip_speed)
-            rows.attempts.append(traj.attempts)
-            fast = timing.time_parameterize(res.q_rad, robot, ctx.kin, tip_speed_max_mm_s=np.inf)
-            if fast.ok:
-                rows.rk.setdefault("TOPPRA, no tip limit", []).append(
-                    (
-                        fast.duration_s,
-                        fd_jerk_max(fast.qdd_rad_s2, period),
-                        float("nan"),
-                        stray(ctx, res, fast.q_rad),
-                    )
-                )
-            variants = [(f"Ruckig {k} rest-to-rest segments", k) for k in segments]
-            variants.append(("Ruckig start->goal direct", 1))
-            for label, k in variants:
+            for label, tip_v, jl in variants:
+                row, traj = _timed_row(ctx, res, tip_v, jl)
+                if row is None:
+                    failed.append(f"pair {i} {label}: {traj.reason}")
+                    continue
+                rows.rows.setdefault(label, []).append(row)
+                if jl and traj.limit_ratios is not None:
+                    rows.jerk_limited_ratios.append(traj.limit_ratios.qddd)
+                    rows.attempts.append(traj.attempts)
+            rk = [(f"Ruckig {k} rest-to-rest segments", k) for k in segments]
+            rk.append(("Ruckig start->goal direct", 1))
+            for label, k in rk:
                 wp = equal_length_waypoints(res.q_rad, k)
                 m, calc_s = ruckig_motion(wp, vmax, amax, jmax, period)
-                rows.rk.setdefault(label, []).append(
-                    (
-                        m.duration_s,
-                        fd_jerk_max(m.qdd_rad_s2, period),
-                        calc_s,
-                        stray(ctx, res, m.q_rad),
-                    )
+                jerk = fd_jerk_per_joint(m.qdd_rad_s2, period)
+                rows.rows.setdefault(label, []).append(
+                    (m.duration_s, jerk, calc_s, stray(ctx, res, m.q_rad))
                 )
-        print_timing(name, len(ends), rows, failed, tip_speed_max_mm_s, jerk_time_s, jmax)
+        print_timing(name, len(ends), rows, failed, jmax)
 
 
 def print_timing(
-    name: str,
-    n_paths: int,
-    rows: TimingRows,
-    failed: list[str],
-    tip_speed_max_mm_s: float,
-    jerk_time_s: float,
-    jmax: FloatArray,
+    name: str, n_paths: int, rows: TimingRows, failed: list[str], jmax: FloatArray
 ) -> None:
-    """One scene's TOPPRA figures and the side-by-side table."""
-    calc = np.asarray(rows.toppra_calc_s) * 1e3
+    """One scene's side-by-side table: duration, per-joint max jerk, calc time, stray."""
     print(
-        f"  {name}: {len(calc)}/{n_paths} paths timed (default + random pairs), "
-        f"{timing.CONTROL_PERIOD_S * 1e3:g} ms period, tip speed {tip_speed_max_mm_s:g} mm/s"
+        f"  {name}: {n_paths} paths (default + random pairs), "
+        f"{timing.CONTROL_PERIOD_S * 1e3:g} ms period; jerk limit (robot description) "
+        + " ".join(f"{v:.2f}" for v in jmax)
+        + " rad/s^3; jerk = max |dqdd|/T over samples and paths, per joint"
     )
     for f in failed:
         print(f"    failed: {f}")
-    if not calc.size:
-        return
+    if rows.jerk_limited_ratios:
+        worst = np.max(np.asarray(rows.jerk_limited_ratios), axis=0)
+        print(
+            "    jerk-limited: worst jerk ratio per joint "
+            + " ".join(f"{v:.3f}" for v in worst)
+            + f", timing runs per path max {max(rows.attempts)}"
+        )
     print(
-        f"    time_parameterize: median {np.median(calc):.1f} ms, p90 "
-        f"{np.percentile(calc, 90):.1f} ms, max {calc.max():.1f} ms per path (median of 3 "
-        f"calls); default path {calc[0]:.1f} ms; TOPPRA runs per path max {max(rows.attempts)}"
+        f"    {'timing':34s} {'dur s med':>9s} {'default':>8s} {'vs TOPPRA':>9s} "
+        f"{'jerk q1':>8s} {'q2':>7s} {'q3':>7s} {'q4':>7s} {'q5':>7s} {'calc ms':>8s} "
+        f"{'tip dev mm':>10s} {'invalid':>7s} {'pivot mm':>8s}"
     )
-    qd = np.max(np.asarray(rows.qd_ratio), axis=0)
-    qdd = np.max(np.asarray(rows.qdd_ratio), axis=0)
-    print(
-        "    worst limit ratios (sampled / used limit): qd "
-        + " ".join(f"{v:.3f}" for v in qd)
-        + ", qdd "
-        + " ".join(f"{v:.3f}" for v in qdd)
-        + f", tip speed {max(rows.tip_ratio):.3f}"
-    )
-    print(
-        f"    side by side (Ruckig: jerk limit qdd_max / {jerk_time_s:g} s = "
-        + " ".join(f"{v:.1f}" for v in jmax)
-        + " rad/s^3, no tip limit; jerk = max |dqdd|/T at T = 4 ms):"
-    )
-    print(
-        f"    {'timing':34s} {'dur s med':>9s} {'default':>8s} {'jerk med':>9s} {'max':>8s}"
-        f" {'calc ms':>8s} {'tip dev mm':>10s} {'invalid':>7s} {'pivot mm':>8s}"
-    )
-    table: list[tuple[str, list[tuple[float, float, float, Stray]]]] = [
-        (
-            f"TOPPRA, tip {tip_speed_max_mm_s:g} mm/s",
-            [
-                (dur, jerk, c / 1e3, s)
-                for dur, jerk, c, s in zip(
-                    rows.toppra_dur_s, rows.toppra_jerk, calc, rows.toppra_stray, strict=True
-                )
-            ],
-        ),
-        *rows.rk.items(),
-    ]
-    for label, vals in table:
+    base: dict[bool, FloatArray] = {}
+    for label, vals in rows.rows.items():
         dur = np.asarray([v[0] for v in vals])
-        jerk = np.asarray([v[1] for v in vals])
+        if label.startswith("TOPPRA alone"):
+            base["tip" in label] = dur
+    for label, vals in rows.rows.items():
+        dur = np.asarray([v[0] for v in vals])
+        jerk = np.max(np.asarray([v[1] for v in vals]), axis=0)
         cs = np.asarray([v[2] for v in vals]) * 1e3
         st = [v[3] for v in vals]
-        calc_txt = f"{np.median(cs):8.2f}" if np.all(np.isfinite(cs)) else f"{'-':>8s}"
+        ref = base.get("tip" in label) if label.startswith("jerk-limited") else None
+        rel = (
+            f"{100.0 * (np.median(dur / ref) - 1.0):+8.1f}%"
+            if ref is not None and ref.size == dur.size
+            else f"{'':>9s}"
+        )
         bad_paths = sum(s.invalid_samples > 0 for s in st)
         print(
-            f"    {label:34s} {np.median(dur):9.2f} {dur[0]:8.2f} {np.median(jerk):9.1f} "
-            f"{jerk.max():8.1f} {calc_txt} {max(s.tip_dev_mm for s in st):10.1f} "
+            f"    {label:34s} {np.median(dur):9.2f} {dur[0]:8.2f} {rel} "
+            + " ".join(f"{v:{8 if i == 0 else 7}.1f}" for i, v in enumerate(jerk))
+            + f" {np.median(cs):8.1f} {max(s.tip_dev_mm for s in st):10.2f} "
             f"{bad_paths:3d}/{len(st):<3d} {max(s.pivot_err_mm for s in st):8.2f}"
         )
     print(
-        "    (tip dev: largest distance of the tip to the nearest path sample; invalid: paths "
-        "with samples outside the free space or the joint limits; pivot: largest pivot error)"
+        "    (vs TOPPRA: median duration over TOPPRA alone at the same tip limit; tip dev: "
+        "largest distance of the tip to the nearest path sample; invalid: paths with samples "
+        "outside the free space or the joint limits; pivot: largest pivot error; Ruckig "
+        "cannot follow the path nor limit the tip speed)"
     )
 
 
@@ -731,16 +714,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=10, help="random pairs per scene")
     ap.add_argument("--tip-speed", type=float, default=20.0, help="tip speed limit, mm/s")
-    ap.add_argument(
-        "--jerk-time-s", type=float, default=0.1, help="Ruckig jerk limit = qdd_max / this"
-    )
     ap.add_argument("--no-stream", action="store_true", help="skip the virtual-bus runs")
     ap.add_argument("--peer-s", type=float, default=2.0, help="bare timer peer per rate, s")
     args = ap.parse_args()
     bus_load_section()
     if not args.no_stream:
         streaming_section(args.tip_speed, args.peer_s)
-    timing_section(args.pairs, args.tip_speed, args.jerk_time_s, (4, 16))
+    timing_section(args.pairs, args.tip_speed, (4, 16))
 
 
 if __name__ == "__main__":
