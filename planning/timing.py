@@ -1,4 +1,4 @@
-"""Time parameterisation of a planned five-joint path: TOPPRA, tapered ends, verified samples.
+"""Time parameterisation of a planned five-joint path: jerk-limited under TOPPRA, verified samples.
 
 Pure: no clocks, no I/O, no printing. One entry point, :func:`time_parameterize`, turns the
 dense path of a plan (``PlanResult.q_rad``, (M, 5) rad) into a :class:`Trajectory` sampled at
@@ -6,6 +6,14 @@ the control period, or into a non-success :class:`Trajectory` with a reason. It 
 None; out-of-range *parameters* (scalings, period, tip speed, gridpoints) raise ``ValueError``
 naming the quantity, the value and the limit, while bad *path data* gives
 ``TimingStatus.INVALID_INPUT``.
+
+By default (``jerk_limited=True``) TOPPRA's time-optimal profile (below, without the end
+ramps) is the upper bound and linearisation point of a jerk-limited profile that also keeps
+the robot's ``qddd_max_rad_s3`` (:mod:`planning.jerk_timing`, README "Timing"); its samples
+are verified for the jerk too (at the samples, acceleration steps over ``T``, position third
+differences over ``T^3``) and a breach tightens that joint's jerk limit and retimes. The
+path is the same: only its timing changes. ``jerk_limited=False`` is TOPPRA alone, as
+described below, a peer for comparison.
 
 What is done, and why (FIELD-NOTES "TOPPRA 0.6.10"):
 
