@@ -683,13 +683,13 @@ def print_timing(
     for label, vals in rows.rows.items():
         dur = np.asarray([v[0] for v in vals])
         if label.startswith("TOPPRA alone"):
-            base["tip" in label] = dur
+            base["no tip limit" in label] = dur
     for label, vals in rows.rows.items():
         dur = np.asarray([v[0] for v in vals])
         jerk = np.max(np.asarray([v[1] for v in vals]), axis=0)
         cs = np.asarray([v[2] for v in vals]) * 1e3
         st = [v[3] for v in vals]
-        ref = base.get("tip" in label) if label.startswith("jerk-limited") else None
+        ref = base.get("no tip limit" in label) if label.startswith("jerk-limited") else None
         rel = (
             f"{100.0 * (np.median(dur / ref) - 1.0):+8.1f}%"
             if ref is not None and ref.size == dur.size
