@@ -67,9 +67,8 @@ PASSES = 2
 """LP passes: the sound first pass under TOPPRA's profile, then one re-linearisation."""
 TRUST = 2.0
 """The second pass lets ``y = r-dot^2`` grow to this factor of the first pass's solution."""
-Y_FLOOR = 1e-6
-"""Lower bound on ``y`` at every constraint point, relative to the peak of TOPPRA's profile
-(the LP runs in those units): ``r-dot`` never falls below 1e-3 of its peak, no stall."""
+Y_FLOOR = 1e-12
+"""Lower bound on ``y`` at every constraint point (``r-dot >= 1e-6``/s): no stall."""
 _UNBOUNDED = 1e12
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 _THETA = np.array([0.0, 0.25, 0.5, 0.75, 1.0])  # constraint points per stage
@@ -319,7 +318,7 @@ def _time_in(
     """``int_0^rho dr / sqrt(y)`` on stage ``i`` (vectorised)."""
     x = 0.5 * (_GL_X[None, :] + 1.0) * rho[:, None]
     yy = _y_at(y, v, h, np.repeat(i[:, None], _GL_X.size, axis=1), x)
-    f = 1.0 / np.sqrt(np.maximum(yy, 1e-12 * float(np.max(y))))  # y > 0 at every point
+    f = 1.0 / np.sqrt(np.maximum(yy, Y_FLOOR))
     return np.asarray(0.5 * rho * (f @ _GL_W))
 
 
@@ -421,36 +420,6 @@ def jerk_profile(
     acceleration limits (without end ramps).
     """
     phi = reparam or Reparam()
-    # units in which TOPPRA's peak y is about 1 (a uniform change of the time unit: y and
-    # v scale by 1 / c, velocity by 1 / sqrt(c), acceleration by 1 / c, jerk by 1 / c^1.5),
-    # so the floor and the solver's tolerances mean the same for a 1 s and a 1000 s move
-    probe = np.asarray(x_toppra(np.linspace(0.0, 1.0, 201)), dtype=np.float64)
-    c = float(np.max(probe)) if probe.size and np.all(np.isfinite(probe)) else 1.0
-    c = c if c > 0.0 else 1.0
-    unit = Limits(lim.vel / math.sqrt(c), lim.acc / c, lim.jerk / c**1.5)
-    profile, why = _jerk_profile(
-        path,
-        unit,
-        lambda sig: np.asarray(x_upper(sig), dtype=np.float64) / c,
-        lambda sig: np.asarray(x_toppra(sig), dtype=np.float64) / c,
-        phi,
-        passes,
-    )
-    if profile is None:
-        return None, why
-    return dataclasses.replace(
-        profile, y=profile.y * c, v=profile.v * c, duration_s=profile.duration_s / math.sqrt(c)
-    ), ""
-
-
-def _jerk_profile(
-    path: PathLike,
-    lim: Limits,
-    x_upper: Callable[[FloatArray], FloatArray],
-    x_toppra: Callable[[FloatArray], FloatArray],
-    phi: Reparam,
-    passes: int,
-) -> tuple[JerkProfile | None, str]:
     pb = _problem(path, phi, lim, x_upper)
     n = pb.n
     xt = np.asarray(x_toppra(pb.s), dtype=np.float64)
@@ -472,13 +441,10 @@ def _jerk_profile(
         if z is None:
             break
         y, v = z[: n + 1], z[n + 1 :]
-        y_pts = _values(pb.cy, pb.stage, n, z)
-        if not np.min(y_pts) > 0.0:  # pragma: no cover - the floor rows rule it out
-            why = f"the profile stalls (r-dot^2 = {np.min(y_pts):.3g})"
-            break
         dur = float(np.sum(stage_times(pb.grid, y, v)))
         if best is None or dur < best.duration_s:
             best = JerkProfile(pb.grid, y, v, phi, dur, k + 1, solves)
+        y_pts = _values(pb.cy, pb.stage, n, z)
         y_lin = np.maximum(y_pts, Y_FLOOR)
         y_ref = np.clip(np.minimum(y_top, TRUST * y_lin), Y_FLOOR, _UNBOUNDED)
         guess = z
@@ -515,7 +481,7 @@ def sample(profile: JerkProfile, period_s: float) -> TimeLaw:
     rho = np.clip(tau * np.sqrt(y[i]), 0.0, h[i])
     for _ in range(30):
         f = _time_in(y, v, h, i, rho) - tau
-        step = f * np.sqrt(np.maximum(_y_at(y, v, h, i, rho), 0.0))
+        step = f * np.sqrt(np.maximum(_y_at(y, v, h, i, rho), Y_FLOOR))
         rho = np.clip(rho - step, 0.0, h[i])
         if np.max(np.abs(step)) < 1e-15:
             break
