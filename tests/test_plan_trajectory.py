@@ -119,7 +119,9 @@ def endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     )
     svc.start()
     assert svc.worker is not None
-    svc.worker.wait_ready()
+    svc.worker.wait_ready(
+        timeout_s=600.0
+    )  # the planning process imports toppra: slow when the machine is busy
     yield ep
     svc.stop("tests done")
 
