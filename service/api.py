@@ -114,7 +114,8 @@ class PlanRequest(_Strict):
     """Plan (and, through ``execute``, run) a move of the forceps tip.
 
     ``start`` defaults to the measured state. ``plan_only`` on an inline execute request
-    plans and times without moving (as MoveIt's ``plan_only``).
+    plans and times without moving (as MoveIt's ``plan_only``). ``include_trajectory``: the
+    reply carries the timed trajectory (``PlanResponse.trajectory``), what will be executed.
     """
 
     scene: Annotated[
@@ -140,6 +141,11 @@ class PlanRequest(_Strict):
     ] = Field(1.0, description="fraction of the joint acceleration limits, (0, 1]")
     plan_only: StrictBool = Field(
         False, description="on an inline execute: plan and time, do not move"
+    )
+    include_trajectory: StrictBool = Field(
+        False,
+        description="also return the timed trajectory (planning.timing.trajectory_json): "
+        "the samples at the control period and the limits they were verified against",
     )
 
 
@@ -167,6 +173,11 @@ class PlanResponse(_Strict):
         None, description="path metrics (psi, joint ranges, clearances; degrees, mm)"
     )
     path: list[PathSample] = Field(default_factory=list, description="the planned waypoints")
+    trajectory: dict[str, Any] | None = Field(
+        None,
+        description="on request (include_trajectory): planning.timing.trajectory_json, the "
+        "samples at the control period and the limits they were verified against",
+    )
 
 
 class ExecuteRequest(_Strict):

@@ -143,8 +143,11 @@ class SaroaClient:
             err = error_from_payload(raw, name)
             raise err from None
 
-    def plan(self, req: api.PlanRequest) -> api.PlanResponse:
-        """``plan``."""
+    def plan(self, req: api.PlanRequest, *, trajectory: bool | None = None) -> api.PlanResponse:
+        """``plan``; ``trajectory=True`` asks for the timed trajectory in the reply
+        (``PlanRequest.include_trajectory``)."""
+        if trajectory is not None:
+            req = req.model_copy(update={"include_trajectory": trajectory})
         out: api.PlanResponse = self._call("plan", req, api.PlanResponse)
         return out
 

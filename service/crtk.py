@@ -201,7 +201,9 @@ def servo_target(
     target is out of reach or closer than ``margin_mm`` to a forbidden surface."""
     d = np.asarray(delta_mm, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(d)) or float(np.max(np.abs(d))) > SERVO_STEP_MAX_MM:
-        raise MotionError(f"servo increment {d.tolist()} mm: each axis within +-{SERVO_STEP_MAX_MM} mm")
+        raise MotionError(
+            f"servo increment {d.tolist()} mm: each axis within +-{SERVO_STEP_MAX_MM} mm"
+        )
     tip = np.asarray(tip_from_mm, dtype=np.float64).reshape(3) + d
     if not bool(np.asarray(scene.is_free(tip[None, :], margin_mm)).reshape(-1)[0]):
         raise MotionError(

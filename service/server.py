@@ -60,7 +60,7 @@ from planning.realign import RealignStatus, plan_realignment
 from planning.resume import ResumeStatus
 from planning.robot import RobotDescription, load_robot
 from planning.scene import BUILTIN_SCENES
-from planning.timing import Trajectory, time_parameterize
+from planning.timing import Trajectory, time_parameterize, trajectory_json
 from safety.checks import preflight, safety_model
 from safety.config import production_limits
 from safety.realign import preflight_realignment
@@ -1348,6 +1348,7 @@ class SaroaService:
             n_setpoints=len(traj.t_s),
             metrics=out.metrics,
             path=samples,
+            trajectory=trajectory_json(traj) if req.include_trajectory else None,
             **base,
         )
         stored = StoredPlan(
@@ -1679,7 +1680,7 @@ def _finish(query: zenoh.Query) -> None:
     waits for the final; dropping our reference later, when some thread lets go of it, could
     hold the reply back until the client's timeout)."""
     with contextlib.suppress(Exception):
-        query.drop()
+        query.drop()  # type: ignore[no-untyped-call]
 
 
 def _initial_life(st: ControlStatus) -> lc.Life:
