@@ -281,7 +281,41 @@ class StateSnapshot(_Strict):
     )
     operation_id: str | None = Field(description="the open operation, if any")
     fault_latched: bool = Field(description="the safety monitor is latched (send reset)")
-    last_safety_event: SafetyEventMsg | None = Field(None, description="the latest trip or warning")
+    last_safety_event: SafetyEventMsg | None = Field(
+        None,
+        description="the root cause of the current fault (kept until it is cleared), else the "
+        "latest trip",
+    )
+    tip_mm: list[Finite] | None = Field(
+        None, description="the measured forceps tip (x, y, z), mm, patient frame"
+    )
+    pivot_error_mm: Finite | None = Field(
+        None, description="the measured distance from the trocar port to the forceps axis, mm"
+    )
+    nearest_surface: str | None = Field(
+        None, description="the organ (or the cavity wall) nearest to the tip and shaft"
+    )
+    nearest_surface_mm: Finite | None = Field(
+        None, description="its clearance, mm (negative: inside)"
+    )
+    scene: str | None = Field(None, description="the scene the arm is docked for")
+    realtime: dict[str, Any] | None = Field(
+        None,
+        description="the control process's real-time policy in force (SCHED_FIFO or the "
+        "documented fallback, with the reason)",
+    )
+
+
+class CartesianMsg(_Strict):
+    """``measured_cp`` / ``setpoint_cp`` (CRTK names): the forceps tip and its axis."""
+
+    t_s: Finite = Field(description="when, s, on the service's monotonic clock")
+    tip_mm: tuple[Finite, Finite, Finite] = Field(description="forceps tip, mm, patient frame")
+    direction: tuple[Finite, Finite, Finite] = Field(
+        description="unit forceps axis, wrist -> tip, patient frame"
+    )
+    pivot_error_mm: Finite = Field(description="distance from the port to the axis, mm")
+    frame: Literal["patient"] = "patient"
 
 
 class JointStateMsg(_Strict):
@@ -421,6 +455,7 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "OperationUpdate": OperationUpdate,
     "StateSnapshot": StateSnapshot,
     "JointStateMsg": JointStateMsg,
+    "CartesianMsg": CartesianMsg,
     "SafetyEventMsg": SafetyEventMsg,
     "ErrorReply": ErrorReply,
 }

@@ -111,6 +111,10 @@ stops the arm along its path (a dead one is seen at once: its sockets close). Th
 a service starved by a loaded host is slow, not gone; the arm is under the control process's
 own monitor the whole time."""
 
+NEAREST_PERIOD_S = 0.1
+"""The nearest-surface clearance in ``state`` is refreshed this often (an exact distance to
+every surface: a few hundred microseconds)."""
+
 RECORD_AFTER_STOP_S = 2.0
 """An operation's recording keeps the measured arm for this long after its final."""
 
@@ -272,6 +276,10 @@ class SaroaService:
         self._responses: dict[str, api.PlanResponse] = {}
         """The plan of each prepared execution, for its reply (accepted or rejected)."""
         self._root_cause_held = False
+        self._cart: tuple[api.CartesianMsg, str] | None = None
+        self._nearest: tuple[str, float] | None = None
+        self._nearest_s = 0.0
+        self._models: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ start and stop
     def start(self) -> None:
@@ -309,7 +317,14 @@ class SaroaService:
         self._decls.append(
             self.session.declare_subscriber(f"{self.prefix}/estop", self._on_estop_put)
         )
-        for name in ("measured_js", "setpoint_js", "operating_state", "safety"):
+        for name in (
+            "measured_js",
+            "setpoint_js",
+            "measured_cp",
+            "setpoint_cp",
+            "operating_state",
+            "safety",
+        ):
             self._pubs[name] = self.session.declare_publisher(f"{self.prefix}/{name}")
         self._decls.append(self.session.liveliness().declare_token(f"{self.prefix}/alive"))
         for target, name in (
@@ -1537,6 +1552,7 @@ class SaroaService:
                         t_s=now, position_rad=[float(v) for v in st.last_setpoint_rad]
                     ),
                 )
+            self._publish_cartesian(st, now)
         op = self.life.op
         if op is not None and op.phase is lc.OpPhase.RUNNING:
             data = self._ops.get(op.op_id)
@@ -1560,6 +1576,51 @@ class SaroaService:
             self._closing = [d for d in self._closing if d not in due]
         for d in due:
             self._close_recording(d)
+
+    def _publish_cartesian(self, st: ControlStatus, now: float) -> None:
+        """``measured_cp`` / ``setpoint_cp`` (tip and forceps axis), and the state's tip,
+        pivot error and nearest surface (every :data:`NEAREST_PERIOD_S`)."""
+        scene = self._monitor_scene_name(st)
+        ctx = self._contexts.get(scene)
+        if ctx is None:
+            return
+        q = np.asarray(st.measured_q_rad, dtype=np.float64)
+        if not np.all(np.isfinite(q)):
+            return
+        tip, _wrist, d = ctx.kin.forward5(q[None, :])
+        pivot = float(ctx.kin.pivot_error_mm(q[None, :])[0])
+        cart = api.CartesianMsg(
+            t_s=st.measured_t_s if np.isfinite(st.measured_t_s) else now,
+            tip_mm=tuple(float(v) for v in tip[0]),
+            direction=tuple(float(v) for v in d[0]),
+            pivot_error_mm=pivot,
+        )
+        self._publish("measured_cp", cart)
+        if st.last_setpoint_rad is not None and st.segment_id is not None:
+            sp = np.asarray(st.last_setpoint_rad, dtype=np.float64)
+            stip, _w, sd = ctx.kin.forward5(sp[None, :])
+            self._publish(
+                "setpoint_cp",
+                api.CartesianMsg(
+                    t_s=now,
+                    tip_mm=tuple(float(v) for v in stip[0]),
+                    direction=tuple(float(v) for v in sd[0]),
+                    pivot_error_mm=float(ctx.kin.pivot_error_mm(sp[None, :])[0]),
+                ),
+            )
+        nearest = self._nearest
+        if now - self._nearest_s >= NEAREST_PERIOD_S:
+            self._nearest_s = now
+            model = self._models.get(scene)
+            if model is None:
+                model = self._models[scene] = safety_model(ctx.kin, ctx.scene)
+            t = (float(tip[0, 0]), float(tip[0, 1]), float(tip[0, 2]))
+            clear = model.clearance.exact(t, pivot)
+            if clear:
+                name = min(clear, key=lambda k: clear[k])
+                nearest = (name, float(clear[name]))
+        self._nearest = nearest
+        self._cart = (cart, scene)
 
     def _on_telemetry(self, b: TelemetryBatch) -> None:
         ids = b.segment_id
@@ -1661,6 +1722,8 @@ class SaroaService:
         st = self._status if self._status is not None else self._status_now()
         life = self.life
         op = life.op
+        cart, scene = self._cart if self._cart is not None else (None, None)
+        nearest = self._nearest
         return api.StateSnapshot(
             operating_state=life.operating_state.value,
             reason=life.reason,
@@ -1672,6 +1735,14 @@ class SaroaService:
             operation_id=op.op_id if op is not None and op.accepted else None,
             fault_latched=st.monitor_latched or life.arm is lc.Arm.FAULT,
             last_safety_event=self._last_event,
+            tip_mm=list(cart.tip_mm) if cart is not None else None,
+            pivot_error_mm=cart.pivot_error_mm if cart is not None else None,
+            nearest_surface=nearest[0] if nearest is not None else None,
+            nearest_surface_mm=nearest[1]
+            if nearest is not None and np.isfinite(nearest[1])
+            else None,
+            scene=scene,
+            realtime=st.realtime.to_json(),
         )
 
 
