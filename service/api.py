@@ -299,6 +299,9 @@ class StateSnapshot(_Strict):
         None, description="its clearance, mm (negative: inside)"
     )
     scene: str | None = Field(None, description="the scene the arm is docked for")
+    port_mm: list[Finite] | None = Field(
+        None, description="the trocar port of that scene, mm, patient frame"
+    )
     realtime: dict[str, Any] | None = Field(
         None,
         description="the control process's real-time policy in force (SCHED_FIFO or the "

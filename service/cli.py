@@ -799,8 +799,204 @@ for _name, _doc in (
     ("disable", "Disable the drives."),
     ("reset", "Clear a latched safety fault (only if the arm is clean and at rest)."),
     ("state", "Print the service's state snapshot."),
+    ("hold", "Stop any motion along its path (controlled) and hold (CRTK hold)."),
 ):
     _register(_name, _doc)
+
+
+def _floats(text: str, label: str, n: tuple[int, ...]) -> tuple[float, ...]:
+    """Comma-separated finite numbers, ``n`` of them (one of the allowed counts)."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise BadInput(f"{label}: expected comma-separated numbers, got {text!r}") from None
+    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
+        counts = " or ".join(str(k) for k in n)
+        raise BadInput(f"{label}: expected {counts} finite numbers, got {text!r}")
+    return vals
+
+
+def _run_motion(
+    name: str,
+    req: Any,
+    wait: bool,
+    connect: str | None,
+    key_prefix: str,
+    zenoh_config: Path | None,
+    as_json: bool,
+) -> None:
+    """Send a CRTK motion; with ``wait``, follow it to its final (PAUSED shown)."""
+    from rich.progress import Progress
+
+    from service.client import ServiceError
+
+    with _client(connect, key_prefix, zenoh_config) as c:
+        try:
+            if not wait:
+                _echo_accepted(c.motion(name, req), as_json)
+            with Progress(disable=as_json, transient=True) as bar:
+                task = bar.add_task(name, total=1.0)
+                resp, final = c.motion_and_wait(
+                    name, req, on_progress=_follow_display(bar, task, name)
+                )
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    if as_json:
+        emit_json({name: resp.model_dump(), "final": final.model_dump() if final else None})
+    else:
+        _echo_final(final, resp.reason)
+    raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
+
+
+WaitOpt = Annotated[bool, typer.Option("--wait", help="follow the operation to its end")]
+PreemptOpt = Annotated[bool, typer.Option("--preempt", help="stop a running operation first")]
+
+
+@client_app.command("move")
+def client_move(
+    tip: Annotated[
+        str | None, typer.Option(help="tip goal X,Y,Z, mm, patient frame (move_cp)")
+    ] = None,
+    joints: Annotated[
+        str | None,
+        typer.Option(help="joint goal q1,q2,q3 (or all five on the pivot), rad (move_jp)"),
+    ] = None,
+    relative: Annotated[
+        bool,
+        typer.Option(
+            "--relative",
+            help="the goal is an increment from where the arm is "
+            "(move_cr: tip mm; move_jr: q1,q2,q3 rad)",
+        ),
+    ] = False,
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Move the forceps (CRTK move_cp / move_cr / move_jp / move_jr), planned around the
+    organs from the measured state."""
+    from service import crtk
+
+    common = dict(
+        velocity_scaling=velocity_scaling,
+        acceleration_scaling=acceleration_scaling,
+        preempt=preempt,
+    )
+    try:
+        if (tip is None) == (joints is None):
+            raise BadInput("give exactly one of --tip and --joints")
+        req: Any
+        if tip is not None:
+            p = _floats(tip, "--tip", (3,))
+            name = "move_cr" if relative else "move_cp"
+            req = (
+                crtk.MoveCrRequest(delta_mm=p, **common)
+                if relative
+                else crtk.MoveCpRequest(tip_mm=p, **common)
+            )
+        else:
+            assert joints is not None
+            if relative:
+                q = _floats(joints, "--joints", (3,))
+                name, req = "move_jr", crtk.MoveJrRequest(delta_rad=q, **common)
+            else:
+                q = _floats(joints, "--joints", (3, 5))
+                name, req = "move_jp", crtk.MoveJpRequest(joints_rad=list(q), **common)
+    except (BadInput, ValueError) as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion(name, req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("insert")
+def client_insert(
+    mm: Annotated[
+        float, typer.Option("--mm", help="along the forceps axis, mm (negative retracts)")
+    ],
+    velocity_scaling: VelOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Insert (or retract) the forceps along its axis: a straight move of the tip along the
+    shaft, checked like any trajectory."""
+    from service import crtk
+
+    try:
+        req = crtk.InsertRequest(depth_mm=mm, velocity_scaling=velocity_scaling, preempt=preempt)
+    except ValueError as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion("insert", req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("home")
+def client_home(
+    pose: Annotated[str, typer.Option(help="the scene's named pose: start or goal")] = "start",
+    velocity_scaling: VelOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Move to a named pose of the scene the arm is docked for (planned, as any move)."""
+    from service import crtk
+
+    try:
+        req = crtk.HomeRequest(pose=pose, velocity_scaling=velocity_scaling, preempt=preempt)  # type: ignore[arg-type]
+    except ValueError as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion("home", req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("jog")
+def client_jog(
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+) -> None:
+    """Drive the tip from the keyboard (servo_cr at 50 Hz while a key is held): arrows move
+    it, i/o insert/retract, +/- speed, space holds, ! is an emergency stop, q quits."""
+    import numpy as np
+
+    from service.client import ServiceError
+    from service.jog import run_jog
+
+    with _client(connect, key_prefix, zenoh_config) as c:
+
+        def send(inc: Any) -> str:
+            try:
+                return c.servo_cr((float(inc[0]), float(inc[1]), float(inc[2]))).reason
+            except ServiceError as exc:
+                return str(exc)
+
+        def command(name: str) -> str:
+            try:
+                return c.command(name).reason
+            except ServiceError as exc:
+                return str(exc)
+
+        def axis() -> Any:
+            try:
+                st = c.state()
+            except ServiceError:
+                return None
+            if st.tip_mm is None or st.port_mm is None:
+                return None
+            d = np.asarray(st.tip_mm) - np.asarray(st.port_mm)
+            n = float(np.linalg.norm(d))
+            return d / n if n > 0 else None
+
+        code = run_jog(send, command, axis)
+    raise typer.Exit(code)
 
 
 @app.command()

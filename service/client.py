@@ -199,6 +199,43 @@ class SaroaClient:
         """``recover`` and follow its operation to the final update."""
         return self._follow(self.recover, on_progress, timeout_s)
 
+    def motion(self, name: str, req: BaseModel) -> api.ExecuteResponse:
+        """A CRTK motion (``move_jp``, ``move_jr``, ``move_cp``, ``move_cr``, ``insert``,
+        ``home``: :data:`service.crtk.MOTIONS`): accepted at once with an operation id, or
+        rejected with the reason."""
+        out: api.ExecuteResponse = self._call(name, req, api.ExecuteResponse)
+        return out
+
+    def motion_and_wait(
+        self,
+        name: str,
+        req: BaseModel,
+        *,
+        on_progress: Callable[[api.OperationUpdate], None] | None = None,
+        timeout_s: float = 300.0,
+    ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
+        """A CRTK motion, followed to its final update."""
+        return self._follow(lambda: self.motion(name, req), on_progress, timeout_s)
+
+    def servo_cr(
+        self, delta_mm: tuple[float, float, float], speed_scaling: float = 1.0
+    ) -> api.CommandResponse:
+        """``servo_cr``: one small tip increment (mm, patient frame), executed at once; no
+        increment for 100 ms is a controlled stop."""
+        from service.crtk import ServoCrRequest
+
+        req = ServoCrRequest(
+            delta_mm=(float(delta_mm[0]), float(delta_mm[1]), float(delta_mm[2])),
+            speed_scaling=float(speed_scaling),
+        )
+        out: api.CommandResponse = self._call("servo_cr", req, api.CommandResponse)
+        return out
+
+    def hold(self) -> api.CommandResponse:
+        """CRTK ``hold``: stop any motion along its path and hold."""
+        out: api.CommandResponse = self._call("hold", api.CommandRequest(), api.CommandResponse)
+        return out
+
     def _still_running(self, operation_id: str) -> bool:
         """``state`` (answered only by the service's queryable) still shows the operation."""
         try:

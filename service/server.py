@@ -1724,6 +1724,8 @@ class SaroaService:
         op = life.op
         cart, scene = self._cart if self._cart is not None else (None, None)
         nearest = self._nearest
+        ctx = self._contexts.get(scene) if scene is not None else None
+        port = [float(v) for v in ctx.kin.port_mm] if ctx is not None else None
         return api.StateSnapshot(
             operating_state=life.operating_state.value,
             reason=life.reason,
@@ -1742,6 +1744,7 @@ class SaroaService:
             if nearest is not None and np.isfinite(nearest[1])
             else None,
             scene=scene,
+            port_mm=port,
             realtime=st.realtime.to_json(),
         )
 
