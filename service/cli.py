@@ -882,7 +882,7 @@ def client_move(
     organs from the measured state."""
     from service import crtk
 
-    common = dict(
+    common: dict[str, Any] = dict(
         velocity_scaling=velocity_scaling,
         acceleration_scaling=acceleration_scaling,
         preempt=preempt,
@@ -895,18 +895,19 @@ def client_move(
             p = _floats(tip, "--tip", (3,))
             name = "move_cr" if relative else "move_cp"
             req = (
-                crtk.MoveCrRequest(delta_mm=p, **common)
+                crtk.MoveCrRequest.model_validate({"delta_mm": p, **common})
                 if relative
-                else crtk.MoveCpRequest(tip_mm=p, **common)
+                else crtk.MoveCpRequest.model_validate({"tip_mm": p, **common})
             )
         else:
             assert joints is not None
             if relative:
                 q = _floats(joints, "--joints", (3,))
-                name, req = "move_jr", crtk.MoveJrRequest(delta_rad=q, **common)
+                name, req = "move_jr", crtk.MoveJrRequest.model_validate({"delta_rad": q, **common})
             else:
                 q = _floats(joints, "--joints", (3, 5))
-                name, req = "move_jp", crtk.MoveJpRequest(joints_rad=list(q), **common)
+                name = "move_jp"
+                req = crtk.MoveJpRequest.model_validate({"joints_rad": list(q), **common})
     except (BadInput, ValueError) as exc:
         fail(str(exc).splitlines()[0])
     _run_motion(name, req, wait, connect, key_prefix, zenoh_config, as_json)
@@ -974,13 +975,13 @@ def client_jog(
 
         def send(inc: Any) -> str:
             try:
-                return c.servo_cr((float(inc[0]), float(inc[1]), float(inc[2]))).reason
+                return str(c.servo_cr((float(inc[0]), float(inc[1]), float(inc[2]))).reason)
             except ServiceError as exc:
                 return str(exc)
 
         def command(name: str) -> str:
             try:
-                return c.command(name).reason
+                return str(c.command(name).reason)
             except ServiceError as exc:
                 return str(exc)
 
