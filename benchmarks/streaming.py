@@ -42,7 +42,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import ruckig
@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from drivers import cia402
-from drivers.base import DriveStatus, MeasuredState
+from drivers.base import ArmDriver, DriveStatus, MeasuredState
 from drivers.canopen_driver import CanopenArmDriver, CanopenConfig, ThreadSyncSource
 from drivers.errors import BusLoadError
 from planning import timing
@@ -173,6 +173,14 @@ class TimedDriver:
 
     def quick_stop(self) -> Any:
         return self.driver.quick_stop()
+
+    @property
+    def sync_cycles(self) -> int | None:
+        return self.driver.sync_cycles
+
+    @property
+    def syncs_skipped(self) -> int:
+        return self.driver.syncs_skipped
 
 
 @dataclass(frozen=True)
@@ -298,11 +306,11 @@ def _stream_on(
             raise RuntimeError(f"{label}: safety monitor not reset: {reset.reason}")
         inner = shell
     guard = TimedGuard(inner, first_step_at_rest=first_step_at_rest)
-    driver = TimedDriver(rig.driver)
-    ex = Execution(driver, guard, traj.q_rad, period, shell.stop_ramp_for(traj))
+    driver = TimedDriver(cast(CanopenArmDriver, rig.driver))
+    ex = Execution(cast(ArmDriver, driver), guard, traj.q_rad, period, shell.stop_ramp_for(traj))
     sniffer = rig.sniffer
     assert sniffer is not None
-    sync = rig.driver.sync_source
+    sync = cast(CanopenArmDriver, rig.driver).sync_source
     overruns0 = sync.overruns if isinstance(sync, ThreadSyncSource) else 0
     load = os.getloadavg()[0]
     with gc_frozen():

@@ -49,11 +49,11 @@ from drivers.base import (
     EmcyRecord,
     FeedbackStatus,
     FloatArray,
-    Lifecycle,
     MeasuredState,
     NodeStatus,
     open_bus,
 )
+from drivers.base import Lifecycle as Lifecycle  # noqa: PLC0414 - re-exported: its former home
 from drivers.cia402 import Cia402State, FrameKind, NmtCommand, NmtState, PositionScale
 from drivers.errors import DriverError, EnableTimeoutError, InvalidInputError, SdoError
 

@@ -673,6 +673,8 @@ def _stream(
         for e in arm.events():
             if e.kind is EventKind.SEGMENT_ENDED and e.segment_id == SEGMENT_ID:
                 ev = e
+            elif e.kind is EventKind.CONTROL_LOST:
+                raise RuntimeError(f"the control process was lost mid-motion: {e.reason}")
         if ev is None and time.monotonic() > deadline:
             arm.quick_stop("saroa run: the execution timed out")
             deadline = time.monotonic() + 5.0

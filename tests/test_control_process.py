@@ -318,9 +318,11 @@ def test_kill_9_of_the_service_mid_move_stops_along_the_path_and_holds(tmp_path:
             n = TRAJ.q_rad.shape[0]
             assert 0 < ev.summary["trajectory_setpoints_sent"] < n  # mid-move
             st = c.status()
-            # never a limp arm: every drive enabled, holding, the monitor watching (latched)
-            assert st.lifecycle.value == "active", st
-            assert set(st.drive_states) == {"OPERATION ENABLED"}, st.drive_states
+            # never a limp arm: every drive powered and holding at rest (the streamer ends
+            # every safety stop with the drives' quick stop once at rest: QUICK STOP
+            # ACTIVE, position held under power), the monitor watching (latched)
+            assert set(st.drive_states) == {"QUICK STOP ACTIVE"}, st.drive_states
+            assert not st.drive_fault or "QUICK" in st.drive_reason.upper(), st.drive_reason
             assert st.monitor_latched and st.monitor_cause is not None
             assert st.monitor_cause["check"] == "service_link"
             assert st.at_rest and st.link_orphaned_s > 2.0
@@ -330,9 +332,11 @@ def test_kill_9_of_the_service_mid_move_stops_along_the_path_and_holds(tmp_path:
             assert st.pivot_error_mm < 0.5
             d = np.linalg.norm(TRAJ.q_rad - ev.stop_q_rad, axis=1).min()
             assert d < 2e-3  # a point of the planned path
-            assert c.sim is not None and set(c.sim.states()) == {"OPERATION ENABLED"}
-            # the new service can work with it
-            assert c.reset().ok
+            assert c.sim is not None and set(c.sim.states()) == {"QUICK STOP ACTIVE"}
+            # the new service can work with it: reset enables the drives again
+            r = c.reset()
+            assert r.ok, r
+            assert set(c.sim.states()) == {"OPERATION ENABLED"}
         finally:
             c.close()
     finally:
@@ -366,8 +370,18 @@ def test_without_a_service_the_drives_are_left_quick_stopped_not_limp(tmp_path: 
 
 RT_PROBE = textwrap.dedent(
     """
-    import json, os, sys
-    os.setgid(65534); os.setuid(65534)  # an unprivileged user
+    import ctypes, json, os, resource
+    # a process without the privileges real time needs: CAP_SYS_NICE (23) and CAP_IPC_LOCK
+    # (14) dropped (capset, _LINUX_CAPABILITY_VERSION_3), RLIMIT_RTPRIO 0, 1 MiB RLIMIT_MEMLOCK
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    resource.setrlimit(resource.RLIMIT_MEMLOCK, (1 << 20, 1 << 20))
+    libc = ctypes.CDLL(None, use_errno=True)
+    hdr = (ctypes.c_uint32 * 2)(0x20080522, 0)
+    data = (ctypes.c_uint32 * 6)()
+    assert libc.syscall(125, hdr, data) == 0  # capget
+    drop = ~((1 << 23) | (1 << 14)) & 0xFFFFFFFF
+    data[0] &= drop; data[1] &= drop; data[2] &= drop  # effective, permitted, inheritable
+    assert libc.syscall(126, hdr, data) == 0, ctypes.get_errno()  # capset
     from service.control.realtime import apply_realtime, current_policy
     st = apply_realtime(requested=True, priority=20)
     print(json.dumps({**st.to_json(), "kernel": current_policy()[0]}))
@@ -375,7 +389,10 @@ RT_PROBE = textwrap.dedent(
 )
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to an unprivileged user")
+@pytest.mark.skipif(
+    os.geteuid() != 0 or os.uname().machine != "x86_64",
+    reason="drops root's capabilities with the x86-64 capset syscall",
+)
 def test_realtime_fallback_is_reported_not_fatal() -> None:
     out = subprocess.run(
         [sys.executable, "-c", RT_PROBE],
@@ -388,4 +405,5 @@ def test_realtime_fallback_is_reported_not_fatal() -> None:
     assert st["policy"] == "SCHED_OTHER" and st["kernel"] == "SCHED_OTHER", st
     assert "sched_setscheduler SCHED_FIFO 20" in st["fallback_reason"], st
     assert "running SCHED_OTHER nice" in st["fallback_reason"]
+    assert "mlockall" in st["fallback_reason"] and not st["mlocked"], st
     assert st["requested"].startswith("SCHED_FIFO 20")

@@ -234,8 +234,15 @@ class LinkServer:
     def _watchdog_loop(self) -> None:
         from service.control.interface import EventKind
 
+        last_wake = time.monotonic()
         while not self.stop.wait(0.05):
             now = time.monotonic()
+            if now - last_wake > 0.5:
+                # this process itself was stopped (SIGSTOP, a stall of the machine): the
+                # service's messages wait in the socket; silence is counted from now
+                with self._lock:
+                    self._last_heard_s = max(self._last_heard_s, now)
+            last_wake = now
             with self._lock:
                 silent = (
                     self._link_conn is not None and now - self._last_heard_s > self.link_timeout_s

@@ -66,16 +66,34 @@ sock.bind((os.environ["CAN_CHANNEL"],))
 sock.settimeout(0.1)
 frames, events = [], {}
 held = None
+target_pid = None
 
 
 def on_term(signum, frame):
     raise SystemExit(0)
 
 
-def signal_run(sig, name):
+def streaming_pid():
+    # the loop runs in the control process that `saroa run` started (python -m service.control)
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if b"-m\0service.control\0" in f.read():
+                        return int(d)
+            except OSError:
+                pass
     with open(os.path.join(out, "run.pid")) as f:
-        os.kill(int(f.read()), sig)
+        return int(f.read())
+
+
+def signal_run(sig, name):
+    global target_pid
+    if name not in ("cont",):
+        target_pid = streaming_pid()
+    os.kill(target_pid, sig)
     events[name] = time.time()
+    events[name + "_pid"] = target_pid
 
 
 signal.signal(signal.SIGTERM, on_term)
@@ -112,8 +130,8 @@ finally:
 """
 
 SCRIPT = """
-hil_bg sim "$PY" -m service.cli sim-arm --interface socketcan --channel "$CAN_CHANNEL" \\
-    --initial-rad "$Q0" --report-json "$OUT/sim.json"
+hil_bg sim chrt -f 30 "$PY" -m service.cli sim-arm --interface socketcan \\
+    --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json"
 if [ "$MODE" != none ]; then
     hil_bg watch "$PY" "$WORK/watch.py" "$MODE" "$STALL_S"
     hil_wait_file "$OUT/watch.ready" 60 || exit 92
@@ -286,14 +304,16 @@ def test_stream_over_vcan0_follows_the_trajectory(
 def test_kill_9_mid_trajectory_drives_quick_stop_themselves(
     uml: BoundRunner, plan_path: list[list[float]]
 ) -> None:
-    """kill -9 of the streaming process: its socket closes, so the kernel's SYNC task ends
-    with it; every drive quick-stops on SYNC loss (0x8100), then reports the missing host
-    heartbeat (0x8130), and comes to rest in QUICK STOP ACTIVE."""
+    """kill -9 of the streaming process (the control process ``saroa run`` started): its
+    socket closes, so the kernel's SYNC task ends with it; every drive quick-stops on SYNC
+    loss (0x8100), then reports the missing host heartbeat (0x8130), and comes to rest in
+    QUICK STOP ACTIVE. ``saroa run`` itself reports the lost control process (exit 1)."""
     s = _session(uml, plan_path[0], "kill", after_s=1.0)
     if "kill" not in s.events:
         _too_slow(s, "the run stopped itself before the trajectory began")
     t_kill = s.events["kill"]
-    assert s.run_rc == 128 + 9 and s.run is None  # killed before it could report
+    assert s.events["kill_pid"] != int(s.result.output("run.pid"))  # the loop, not saroa run
+    assert s.run_rc == 1 and s.run is None, s.result.describe()  # it reports the loss
     _assert_streamed_before(s, t_kill)
     syncs = s.sync_times()
     assert len(syncs[syncs > t_kill + 0.1]) == 0, syncs[syncs > t_kill] - t_kill  # BCM task gone
