@@ -11,6 +11,7 @@ from typing import Annotated, Any, NoReturn
 import numpy as np
 import typer
 
+from safety.config import CONTROL_RATE_HZ, TIP_SPEED_MAX_MM_S
 from service.planning_job import BadInput, PlanningContext, parse_point_mm, plan_between
 
 app = typer.Typer(
@@ -148,7 +149,7 @@ def run(
     scene: SceneOpt = "bladder",
     start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm")] = None,
     goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
-    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = 250.0,
+    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = CONTROL_RATE_HZ,
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
     inject: Annotated[
         str | None,
@@ -157,10 +158,11 @@ def run(
     inject_at: Annotated[float, typer.Option("--inject-at", help="seconds into the motion")] = 1.0,
     interface: Annotated[str, typer.Option(help="python-can interface")] = "virtual",
     channel: Annotated[str | None, typer.Option(help="CAN channel (socketcan: vcan0)")] = None,
-    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = 20.0,
+    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = TIP_SPEED_MAX_MM_S,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """Plan, time and stream to the arm (the in-process simulated arm by default)."""
+    """Plan, time and stream through the control process (by default to the simulated arm,
+    in a process of its own)."""
     from service.run_job import Fault
     from service.run_job import run as run_job
 
@@ -194,6 +196,7 @@ def run(
             interface=interface,
             channel=channel,
             tip_speed_max_mm_s=tip_speed,
+            scene_arg=scene,
         )
     except BadInput as exc:
         fail(str(exc))
