@@ -476,7 +476,7 @@ def run_prepared(
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     made_dir = run_dir is None
-    rdir = tempfile.mkdtemp(prefix="saroa-run-") if run_dir is None else run_dir
+    rdir = tempfile.mkdtemp(prefix="saroa-run-") if run_dir is None else run_dir  # a key only
     cfg = ControlConfig(
         run_dir=rdir,
         monitor=MonitorSpec(scene_arg or ctx.scene.name, tip_speed_max_mm_s),

@@ -64,6 +64,7 @@ from service.control.server import (
     QS_SOCKET,
     SIM_SOCKET,
     control_dir,
+    make_private_dir,
 )
 
 FloatArray = NDArray[np.float64]
@@ -285,7 +286,10 @@ class ProcessArmControl(ArmControl):
             return ControlResult.refused(ResultCode.CLOSED, "closed", "make a new one")
         if self._started:
             return ControlResult.success("already started")
-        self.cdir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        try:
+            make_private_dir(self.cdir)
+        except OSError as exc:
+            return ControlResult.refused(ResultCode.LINK, str(exc), "check the control directory")
         attached = self._attach()
         if attached is not None and not attached.ok and attached.code is not ResultCode.LINK:
             return attached
@@ -742,6 +746,8 @@ class ProcessArmControl(ArmControl):
             if self._ring is not None:
                 self._ring.close()
                 self._ring = None
+        if not (self.cdir / INFO_FILE).exists():  # its control process is gone: tidy up
+            shutil.rmtree(self.cdir, ignore_errors=True)
 
     def _wait_control_exit(self, timeout_s: float) -> None:
         p = self._control_proc

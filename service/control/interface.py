@@ -677,11 +677,13 @@ class ControlConfig:
     """How to bring the control process up (``ProcessArmControl(config)``).
 
     ``run_dir``: the service's data directory for this arm; the control process's Unix
-    sockets live in ``run_dir/control`` (mode 0700), so a restarted service with the same
-    ``run_dir`` finds it. ``rate_hz``: the control rate (default
-    :data:`safety.config.CONTROL_RATE_HZ`). ``interface`` / ``channel``: ``"unixcan"`` (the
-    embedded default: the simulated arm in its own process on the inter-process CAN
-    transport :mod:`drivers.unixcan`, channel a directory under ``run_dir``), ``"socketcan"``
+    sockets live in a private directory named by a hash of it
+    (:func:`service.control.server.control_dir`: ``/dev/shm/saroa-ctl-<hash>``, mode 0700),
+    so a restarted service with the same ``run_dir`` finds it. ``rate_hz``: the control
+    rate (default :data:`safety.config.CONTROL_RATE_HZ`). ``interface`` / ``channel``:
+    ``"unixcan"`` (the embedded default: the simulated arm in its own process on the
+    inter-process CAN transport :mod:`drivers.unixcan`, channel a directory in the control
+    directory), ``"socketcan"``
     + ``"vcan0"`` (the HIL rig, a real arm), or ``"virtual"`` (the simulated arm inside the
     control process: tests of the control process only). ``simulated_arm``: start the
     simulated arm (``unixcan``: its own process; ``virtual``: in the control process).

@@ -10,6 +10,7 @@ and serves the link in ``DIR/control/``:
 * ``qs.sock`` (Unix datagram): every datagram is a quick stop, handled at once on a thread
   of its own; the command thread handles any that wait before each command (so a quick stop
   sent before a ``start_segment`` is always applied first).
+* the directory is :func:`control_dir` of the service's ``run_dir`` (under ``/dev/shm``);
 * ``control.lock``: ``flock``ed while the process lives (one control process per directory);
   ``control.json``: its pid, the ring's path and the period, for a service that restarts.
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import hashlib
 import json
 import logging
 import os
@@ -53,8 +55,42 @@ BUS_DIR = "bus"
 SIM_SOCKET = "sim.sock"
 
 
+SOCKET_ROOT_ENV = "SAROA_CONTROL_SOCKET_DIR"
+
+
+def socket_root() -> Path:
+    """Where control directories live: ``$SAROA_CONTROL_SOCKET_DIR``, else ``/dev/shm`` (a
+    local tmpfs: Unix sockets work there, unlike on the user-mode Linux rig's hostfs), else
+    the temporary directory."""
+    env = os.environ.get(SOCKET_ROOT_ENV)
+    if env:
+        return Path(env)
+    shm = Path("/dev/shm")
+    if shm.is_dir() and os.access(shm, os.W_OK):
+        return shm
+    return Path(os.environ.get("TMPDIR", "/tmp"))
+
+
 def control_dir(run_dir: str | Path) -> Path:
-    return Path(run_dir) / CONTROL_DIR
+    """The control process's directory for a service's ``run_dir``: short and local (a Unix
+    socket path must stay under 108 bytes; a data directory can be long, or on a file system
+    without sockets), named by a hash of the absolute ``run_dir`` so that a restarted
+    service with the same ``run_dir`` finds it."""
+    key = hashlib.sha256(os.path.abspath(os.fspath(run_dir)).encode()).hexdigest()[:16]
+    return socket_root() / f"saroa-ctl-{key}"
+
+
+def make_private_dir(path: Path) -> None:
+    """Create ``path`` (0700) or accept it only if it is ours and private: a directory that
+    anyone else made or can write is refused (``PermissionError``), since whoever writes in
+    it can put frames on the bus and commands to the arm."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = path.stat()
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise PermissionError(
+            f"{path} belongs to uid {st.st_uid} with mode {oct(st.st_mode & 0o777)}: a control "
+            "directory must be the service user's own, mode 0700"
+        )
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -398,7 +434,11 @@ class LinkServer:
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     cdir = control_dir(args.run_dir)
-    cdir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        make_private_dir(cdir)
+    except OSError as exc:
+        _ready(False, reason=str(exc))
+        return 2
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
