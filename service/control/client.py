@@ -70,9 +70,10 @@ from service.control.server import (
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger(__name__)
 
-START_TIMEOUT_S = 30.0
-"""How long ``start`` waits for a new control process to be ready (imports, drive
-configuration; a loaded 2-core machine needs seconds)."""
+START_TIMEOUT_S = 120.0
+"""How long ``start`` waits for a new control process (and the simulated arm) to be ready:
+imports and the drives' configuration take 1-5 s here, but a user-mode Linux guest on a
+loaded machine was seen to need more than 30 s (every syscall of an import is slow there)."""
 SIM_RT_PRIORITY_OFFSET = 10
 """The simulated arm runs this many FIFO levels above the control process (it is the
 hardware: its timing must not be what the loop's figures measure)."""
