@@ -245,17 +245,19 @@ def control_loop(rate_hz: float, condition: str, duration_s: float) -> tuple[Fig
                 traj = there if k % 2 == 0 else back
                 sid = f"b{k}"
                 r = arm.start_segment(SegmentSpec(sid, traj.q_rad, qdd, period, traj.qd_rad_s))
-                assert r.ok, r.reason
+                if not r.ok:
+                    notes.append(f"{sid} refused: {r.reason}"[:100])
+                    break
                 ev = arm.wait_event(EventKind.SEGMENT_ENDED, traj.duration_s + 10, segment_id=sid)
                 assert ev is not None
-                if ev.outcome is None or ev.outcome.value != "succeeded":
-                    notes.append(f"{sid}: {ev.outcome} {ev.reason}")
-                    break
                 k += 1
                 if condition != "record":
                     b = arm.telemetry()
-                    m = b.segment_id == sid
-                    t_all.append(b.t_s[m])
+                    t_all.append(b.t_s[b.segment_id == sid])
+                if ev.outcome is None or ev.outcome.value != "succeeded":
+                    what = ev.outcome.value if ev.outcome else None
+                    notes.append(f"{sid}: {what}: {ev.reason}"[:100])
+                    break
         if isinstance(recorder, Recorder):
             notes.append(f"recorded {recorder.slots} slots")
             ts, ids = np.concatenate(recorder.t_s), np.concatenate(recorder.segment_id)

@@ -62,7 +62,7 @@ DEFAULT_QD_MAX_RAD_S: tuple[float, ...] = tuple(np.radians([20.0, 20.0, 20.0, 30
 DEFAULT_QDD_MAX_RAD_S2: tuple[float, ...] = tuple(np.radians([40.0, 40.0, 40.0, 60.0, 60.0]))
 """Saroa acceleration limits, rad/s^2."""
 
-IDLE_POLL_S = 0.002
+IDLE_POLL_S = 0.005
 """The arm's thread ticks (SYNC-loss and heartbeat timing) at least this often when no frame
 comes; frames wake it at once."""
 ACTUATOR_SPEED_FACTOR = 2.0
