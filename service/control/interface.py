@@ -105,10 +105,13 @@ __all__ = [
 
 LINK_POLL_PERIOD_S = 0.02
 """The client polls the control process's status this often; the poll is the keepalive."""
-LINK_TIMEOUT_S = 1.0
+LINK_TIMEOUT_S = 5.0
 """No message from the service for this long (and its sockets still open): the link is
-lost, as if the service had died. One second is 50 missed polls: a stalled service, not a
-slow one (its GIL-heavy work stalls it for tens of ms, never a second)."""
+lost, as if the service had died (a dead one is seen at once: its sockets close). 5 s is
+250 missed polls: a hung service, not a busy one (1 s was tried: a service process busy
+recording at normal priority beside two CPU-bound processes missed its polls for a second,
+and its motions were stopped for it; the control process guards the motion on its own
+meanwhile)."""
 ORPHAN_HOLD_S = 30.0
 """After the link is lost, the control process holds the arm under the monitor this long,
 drives enabled, waiting for a service to take over; then a CiA 402 quick stop."""
