@@ -46,7 +46,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import ruckig
@@ -328,8 +328,8 @@ def _stream_on(
             raise RuntimeError(f"{label}: safety monitor not reset: {reset.reason}")
         inner = shell
     guard = TimedGuard(inner, first_step_at_rest=first_step_at_rest)
-    driver = TimedDriver(rig.driver)
-    ex = Execution(driver, guard, traj.q_rad, period, shell.stop_ramp_for(traj))
+    driver = TimedDriver(cast(CanopenArmDriver, rig.driver))
+    ex = Execution(cast(ArmDriver, driver), guard, traj.q_rad, period, shell.stop_ramp_for(traj))
     sniffer = rig.sniffer
     assert sniffer is not None
     sync = rig.driver.sync_source if isinstance(rig.driver, CanopenArmDriver) else None

@@ -11,6 +11,7 @@ from typing import Annotated, Any, NoReturn
 import numpy as np
 import typer
 
+from safety.config import CONTROL_RATE_HZ, TIP_SPEED_MAX_MM_S
 from service.planning_job import BadInput, PlanningContext, parse_point_mm, plan_between
 
 # rich_markup_mode=None: click's help, where a flag shows as a flag (``--json``), not as
@@ -217,7 +218,7 @@ def run(
     scene: SceneOpt = "bladder",
     start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm")] = None,
     goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
-    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = 250.0,
+    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = CONTROL_RATE_HZ,
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
     inject: Annotated[
         str | None,
@@ -226,10 +227,11 @@ def run(
     inject_at: Annotated[float, typer.Option("--inject-at", help="seconds into the motion")] = 1.0,
     interface: Annotated[str, typer.Option(help="python-can interface")] = "virtual",
     channel: Annotated[str | None, typer.Option(help="CAN channel (socketcan: vcan0)")] = None,
-    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = 20.0,
+    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = TIP_SPEED_MAX_MM_S,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """Plan, time and stream to the arm (the in-process simulated arm by default).
+    """Plan, time and stream through the control process (by default to the simulated arm,
+    in a process of its own).
 
     Exit code 0 when the motion succeeded, 3 when the safety monitor stopped it, 2 for bad
     input, 1 for any other failure."""
@@ -266,6 +268,7 @@ def run(
             interface=interface,
             channel=channel,
             tip_speed_max_mm_s=tip_speed,
+            scene_arg=scene,
         )
     except BadInput as exc:
         fail(str(exc))

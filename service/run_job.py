@@ -476,7 +476,7 @@ def run_prepared(
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     made_dir = run_dir is None
-    rdir = tempfile.mkdtemp(prefix="saroa-run-") if run_dir is None else run_dir
+    rdir = tempfile.mkdtemp(prefix="saroa-run-") if run_dir is None else run_dir  # a key only
     cfg = ControlConfig(
         run_dir=rdir,
         monitor=MonitorSpec(scene_arg or ctx.scene.name, tip_speed_max_mm_s),
@@ -673,6 +673,8 @@ def _stream(
         for e in arm.events():
             if e.kind is EventKind.SEGMENT_ENDED and e.segment_id == SEGMENT_ID:
                 ev = e
+            elif e.kind is EventKind.CONTROL_LOST:
+                raise RuntimeError(f"the control process was lost mid-motion: {e.reason}")
         if ev is None and time.monotonic() > deadline:
             arm.quick_stop("saroa run: the execution timed out")
             deadline = time.monotonic() + 5.0

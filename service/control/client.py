@@ -64,14 +64,16 @@ from service.control.server import (
     QS_SOCKET,
     SIM_SOCKET,
     control_dir,
+    make_private_dir,
 )
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger(__name__)
 
-START_TIMEOUT_S = 30.0
-"""How long ``start`` waits for a new control process to be ready (imports, drive
-configuration; a loaded 2-core machine needs seconds)."""
+START_TIMEOUT_S = 120.0
+"""How long ``start`` waits for a new control process (and the simulated arm) to be ready:
+imports and the drives' configuration take 1-5 s here, but a user-mode Linux guest on a
+loaded machine was seen to need more than 30 s (every syscall of an import is slow there)."""
 SIM_RT_PRIORITY_OFFSET = 10
 """The simulated arm runs this many FIFO levels above the control process (it is the
 hardware: its timing must not be what the loop's figures measure)."""
@@ -285,7 +287,10 @@ class ProcessArmControl(ArmControl):
             return ControlResult.refused(ResultCode.CLOSED, "closed", "make a new one")
         if self._started:
             return ControlResult.success("already started")
-        self.cdir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        try:
+            make_private_dir(self.cdir)
+        except OSError as exc:
+            return ControlResult.refused(ResultCode.LINK, str(exc), "check the control directory")
         attached = self._attach()
         if attached is not None and not attached.ok and attached.code is not ResultCode.LINK:
             return attached
@@ -742,6 +747,8 @@ class ProcessArmControl(ArmControl):
             if self._ring is not None:
                 self._ring.close()
                 self._ring = None
+        if not (self.cdir / INFO_FILE).exists():  # its control process is gone: tidy up
+            shutil.rmtree(self.cdir, ignore_errors=True)
 
     def _wait_control_exit(self, timeout_s: float) -> None:
         p = self._control_proc

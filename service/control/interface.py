@@ -105,10 +105,13 @@ __all__ = [
 
 LINK_POLL_PERIOD_S = 0.02
 """The client polls the control process's status this often; the poll is the keepalive."""
-LINK_TIMEOUT_S = 1.0
+LINK_TIMEOUT_S = 5.0
 """No message from the service for this long (and its sockets still open): the link is
-lost, as if the service had died. One second is 50 missed polls: a stalled service, not a
-slow one (its GIL-heavy work stalls it for tens of ms, never a second)."""
+lost, as if the service had died (a dead one is seen at once: its sockets close). 5 s is
+250 missed polls: a hung service, not a busy one (1 s was tried: a service process busy
+recording at normal priority beside two CPU-bound processes missed its polls for a second,
+and its motions were stopped for it; the control process guards the motion on its own
+meanwhile)."""
 ORPHAN_HOLD_S = 30.0
 """After the link is lost, the control process holds the arm under the monitor this long,
 drives enabled, waiting for a service to take over; then a CiA 402 quick stop."""
@@ -677,11 +680,13 @@ class ControlConfig:
     """How to bring the control process up (``ProcessArmControl(config)``).
 
     ``run_dir``: the service's data directory for this arm; the control process's Unix
-    sockets live in ``run_dir/control`` (mode 0700), so a restarted service with the same
-    ``run_dir`` finds it. ``rate_hz``: the control rate (default
-    :data:`safety.config.CONTROL_RATE_HZ`). ``interface`` / ``channel``: ``"unixcan"`` (the
-    embedded default: the simulated arm in its own process on the inter-process CAN
-    transport :mod:`drivers.unixcan`, channel a directory under ``run_dir``), ``"socketcan"``
+    sockets live in a private directory named by a hash of it
+    (:func:`service.control.server.control_dir`: ``/dev/shm/saroa-ctl-<hash>``, mode 0700),
+    so a restarted service with the same ``run_dir`` finds it. ``rate_hz``: the control
+    rate (default :data:`safety.config.CONTROL_RATE_HZ`). ``interface`` / ``channel``:
+    ``"unixcan"`` (the embedded default: the simulated arm in its own process on the
+    inter-process CAN transport :mod:`drivers.unixcan`, channel a directory in the control
+    directory), ``"socketcan"``
     + ``"vcan0"`` (the HIL rig, a real arm), or ``"virtual"`` (the simulated arm inside the
     control process: tests of the control process only). ``simulated_arm``: start the
     simulated arm (``unixcan``: its own process; ``virtual``: in the control process).
