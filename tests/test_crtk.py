@@ -4,6 +4,7 @@ through a pseudo-terminal."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pty
@@ -50,9 +51,13 @@ def _settled_state(c: SaroaClient) -> api.StateSnapshot:
     last: api.StateSnapshot | None = None
     for _ in range(100):
         s = c.state()
-        if last is not None and s.tip_mm is not None and last.tip_mm is not None:
-            if float(np.max(np.abs(np.subtract(s.tip_mm, last.tip_mm)))) < 0.005:
-                return s
+        if (
+            last is not None
+            and s.tip_mm is not None
+            and last.tip_mm is not None
+            and float(np.max(np.abs(np.subtract(s.tip_mm, last.tip_mm)))) < 0.005
+        ):
+            return s
         last = s
         time.sleep(0.05)
     assert last is not None
@@ -235,10 +240,8 @@ def test_saroa_client_jog_in_a_pseudo_terminal(armed, tmp_path: Path) -> None:  
         _, status = os.waitpid(pid, 0)
         assert os.WEXITSTATUS(status) == 0
     finally:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, 9)
-        except ProcessLookupError:
-            pass
         os.close(fd)
     moved = _tip(c) - t0
     assert 0.5 < moved[1] < 3.0 and abs(moved[0]) < 0.3, moved
