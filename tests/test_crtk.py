@@ -157,8 +157,10 @@ def test_servo_cr_follows_the_increments_and_the_deadman_stops_it(armed) -> None
     try:
         t_next = time.monotonic()
         for _ in range(50):
-            r = c.servo_cr((0.0, 0.2, 0.0))
-            assert r.ok or "starting" in r.reason, r.reason
+            try:
+                assert c.servo_cr((0.0, 0.2, 0.0)).ok
+            except ServiceError as exc:  # while the servo operation starts: one or two
+                assert exc.error == "busy", exc
             t_next += 0.02
             time.sleep(max(t_next - time.monotonic(), 0.0))
         assert c.state().operating_state == "BUSY"
