@@ -413,12 +413,18 @@ class Journal:
 
     def _read_locked(self) -> JournalScan:
         """Scan the file through the locked descriptor (what this writer will append to)."""
+        chunks: list[bytes] = []
         try:
-            size = os.fstat(self._fd).st_size
-            data = os.pread(self._fd, size, 0) if size else b""
+            size, done = os.fstat(self._fd).st_size, 0
+            while done < size:  # one pread returns at most ~2 GiB
+                chunk = os.pread(self._fd, size - done, done)
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                done += len(chunk)
         except OSError as exc:
             raise JournalError(f"journal {self.path}: cannot read ({exc})") from exc
-        return scan_bytes(data)
+        return scan_bytes(b"".join(chunks))
 
     def _repair_tail(self, scan: JournalScan) -> None:
         """End a torn last line: a whole record gets its newline; a partial one is cut off and
