@@ -6,7 +6,10 @@
 * ``psi'_RMS = sqrt((1/s_C) int (dpsi/ds)^2 ds)`` and ``max |dpsi/ds|`` (Table 1, third
   column, deg/mm);
 * the range of motion of each of the five joints, and the minimum clearance of tip and
-  shaft to every organ (and of the tip to the cavity wall).
+  shaft to every organ (and of the tip to the cavity wall);
+* ``retraction_mm`` (issue 11 §2): how far the tip rises above the shallower endpoint
+  (``max z - max(z_start, z_goal)``, patient frame z up, 0 if it never does). A path that
+  pulls the forceps back toward the port to pivot there lowers psi; a surgeon asks how much.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class PathMetrics:
     joint_range_deg: list[float]
     min_clearance_mm: dict[str, float]
     tip_path_length_mm: float
+    retraction_mm: float
 
     def as_dict(self) -> dict[str, object]:
         """Plain data for JSON."""
@@ -53,6 +57,12 @@ def resample_by_arc_length(points: FloatArray, step_mm: float) -> tuple[FloatArr
     su = np.linspace(0.0, total, n + 1)
     out = np.column_stack([np.interp(su, s, points[:, i]) for i in range(points.shape[1])])
     return out, su
+
+
+def retraction_mm(tip_mm_patient: FloatArray) -> float:
+    """How far the tip rises above the shallower endpoint, mm (>= 0), tips (N, 3) in order."""
+    z = np.atleast_2d(np.asarray(tip_mm_patient, dtype=np.float64))[:, 2]
+    return float(max(0.0, float(np.max(z)) - max(float(z[0]), float(z[-1]))))
 
 
 def distance_to_polyline(point: FloatArray, polyline: FloatArray) -> float:
@@ -96,4 +106,5 @@ def path_metrics(
         joint_range_deg=[float(v) for v in np.ptp(q, axis=0)],
         min_clearance_mm=clear,
         tip_path_length_mm=total,
+        retraction_mm=retraction_mm(tip_mm),
     )

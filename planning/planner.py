@@ -7,14 +7,17 @@ Joint space (paper Sec. "Joint Space Path Planning", "Proposed edge cost functio
 * edge cost (Eq. edge) at the midpoint ``qbar``:
   ``c = sqrt(dq^T G(qbar) dq) [1 + sigma_q / ||qbar - q_a(qbar)||]``;
 * ``|V_q|`` valid samples joined by their 3-D Delaunay graph; every edge is checked densely
-  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); a cubic
-  spline through the node sequence, checked densely and
-  repaired by densifying the knots along the (valid) polyline where it cuts a corner.
+  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); the
+  cost-preserving shortcut of the node path; then, instead of the paper's cubic spline
+  through the nodes (which overshoots between few, unevenly spaced knots), a C2 cubic
+  B-spline on corner-densified knots that rounds only the corners, within
+  ``smoothing_deviation_rad`` of the validated knot path (``planning.smoothing``), checked
+  densely.
   The exact endpoints join the roadmap through their ``connect_k`` nearest nodes (the
   vertices of a Delaunay insertion's star are among them in practice), each edge checked.
 
 Position space (Eq. cost_x): samples in the free, reachable cavity, 3-D Delaunay, cost
-``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, cubic spline in x, then ``K^-1``
+``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, the same smoothing in x, then ``K^-1``
 along the path. Build (expensive, cacheable per scene) and query (cheap) are separate, as in
 OMPL's ``clear()`` / ``clearQuery()``.
 """
@@ -28,7 +31,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.interpolate import CubicSpline
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import Delaunay, cKDTree
@@ -36,6 +38,7 @@ from scipy.spatial import Delaunay, cKDTree
 from planning import cspace
 from planning.kinematics import IK_REASONS, IKStatus, SaroaKinematics
 from planning.scene import Scene
+from planning.smoothing import smooth_knot_path
 from planning.validity import (
     INVALID_REASONS,
     Invalid,
@@ -77,9 +80,24 @@ class PlannerParams(BaseModel):
     )
     edge_step_rad: float = Field(np.radians(0.5), gt=0, description="edge check resolution")
     edge_step_mm: float = Field(2.0, gt=0, description="position-space edge check step")
-    path_step_rad: float = Field(np.radians(0.25), gt=0, description="spline check step")
+    path_step_rad: float = Field(np.radians(0.25), gt=0, description="smooth path check step")
     connect_k: int = Field(12, ge=1, le=64, description="nearest nodes tried per endpoint")
-    repair_passes: int = Field(8, ge=0, le=20)
+    smoothing_deviation_rad: float = Field(
+        np.radians(1.0),
+        ge=0,
+        description="corner budget of the joint path's smoothing: it stays this close to the "
+        "validated knot path (issue 11 §2 asks for <= 2 deg)",
+    )
+    smoothing_deviation_mm: float = Field(
+        4.0, ge=0, description="the same for the position-space baseline's tip path"
+    )
+    repair_passes: int = Field(
+        8,
+        ge=0,
+        le=20,
+        description="times a corner's budget may be halved where the smooth path fails the "
+        "dense check",
+    )
     shortcut: bool = Field(
         True,
         description="replace runs of Dijkstra nodes by a straight valid edge when that does "
@@ -96,8 +114,10 @@ class PlanResult:
     """A plan: status, reason and (on success) the dense path.
 
     ``q_rad`` (M, 5) all five joints, ``tip_mm`` (M, 3) and ``wrist_mm`` (M, 3) in the
-    patient frame, ``nodes_q_rad`` (K, 3) the Dijkstra nodes with the exact endpoints,
-    ``knots_q_rad`` (J, 3) the spline knots after repair.
+    patient frame, ``nodes_q_rad`` (K, 3) the knot path (shortcut Dijkstra nodes with the
+    exact endpoints), ``knots_q_rad`` (J, 3) the smooth path's B-spline control polygon
+    (:class:`planning.smoothing.BSpline`; the knots plus two points per leg at each corner),
+    ``repairs`` how many times a corner's budget was halved.
     """
 
     status: PlanStatus
@@ -214,66 +234,27 @@ def shortcut_path(
     return nodes[out]
 
 
-def _spline(knots: FloatArray) -> tuple[CubicSpline, float]:
-    chord = np.linalg.norm(np.diff(knots, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(chord)])
-    return CubicSpline(s, knots, bc_type="natural"), float(s[-1])
-
-
-def spline_with_repair(
-    polyline: FloatArray,
-    validate: Callable[[FloatArray], IntArray],
-    step: float,
-    passes: int,
-) -> tuple[FloatArray, FloatArray, int, str]:
-    """Cubic spline through a valid polyline, densified where it breaks a constraint.
-
-    ``polyline`` (K, d): knots whose straight segments are known valid. The spline is
-    sampled at spacing ``<= step`` (in the knot space's units, inf-norm) and checked with
-    ``validate``; the knot segments around an invalid sample get their midpoint added,
-    which pulls the spline toward the polyline. Returns ``(samples (M, d), knots, passes
-    used, reason)``; ``reason`` is empty on success.
-    """
-    knots = np.asarray(polyline, dtype=np.float64)
-    # Drop duplicate knots (zero-length segments break the chord parametrisation).
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9])
-    knots = knots[keep]
-    if knots.shape[0] < 2:
-        return knots, knots, 0, "path has a single point"
-    for attempt in range(passes + 1):
-        if knots.shape[0] == 2:
-            chord = float(np.linalg.norm(knots[1] - knots[0]))
-            n = max(int(np.ceil(np.max(np.abs(knots[1] - knots[0])) / step)), 2)
-            t = np.linspace(0.0, 1.0, n + 1)
-            samples = knots[0] + t[:, None] * (knots[1] - knots[0])
-            codes = validate(samples)
-            bad = np.flatnonzero(codes)
-            if bad.size == 0:
-                return samples, knots, attempt, ""
-            del chord
-            return samples, knots, attempt, _reason(codes[bad[0]], bad[0] / n)
-        spl, total = _spline(knots)
-        span = np.max(np.abs(np.diff(knots, axis=0)), axis=1).sum()
-        n = max(int(np.ceil(span / step)) * 2, 16)
-        s = np.linspace(0.0, total, n + 1)
-        samples = spl(s)
-        codes = validate(samples)
-        bad = np.flatnonzero(codes)
-        if bad.size == 0:
-            return samples, knots, attempt, ""
-        if attempt == passes:
-            return samples, knots, attempt, _reason(codes[bad[0]], s[bad[0]] / total)
-        knot_s = spl.x
-        seg = np.unique(np.clip(np.searchsorted(knot_s, s[bad]) - 1, 0, len(knot_s) - 2))
-        segs = np.unique(np.concatenate([seg - 1, seg, seg + 1]))
-        segs = segs[(segs >= 0) & (segs < len(knot_s) - 1)]
-        mids = 0.5 * (knots[segs] + knots[segs + 1])
-        knots = np.insert(knots, segs + 1, mids, axis=0)
-    raise AssertionError("unreachable")  # pragma: no cover
-
-
 def _reason(code: int, frac: float) -> str:
     return f"path breaks {INVALID_REASONS[Invalid(int(code))]} at {100.0 * frac:.0f}% of its length"
+
+
+def smooth_and_check(
+    knots: FloatArray,
+    validate: Callable[[FloatArray], IntArray],
+    *,
+    step: float,
+    deviation: float,
+    passes: int,
+) -> tuple[FloatArray, FloatArray, int, str]:
+    """:func:`planning.smoothing.smooth_knot_path` with a readable reason: ``(samples (M, d),
+    control polygon (P, d), passes used, reason)``, the reason empty on success."""
+    samples, controls, used, bad = smooth_knot_path(
+        knots, validate, step=step, deviation=deviation, passes=passes
+    )
+    if bad < 0:
+        return samples, controls, used, ""
+    code = int(validate(samples[bad : bad + 1])[0])
+    return samples, controls, used, _reason(code, bad / max(samples.shape[0] - 1, 1))
 
 
 class _RoadmapPlanner:
@@ -492,8 +473,12 @@ class JointSpacePlanner(_RoadmapPlanner):
         if poly_or_none is None:
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
         poly = poly_or_none
-        samples, knots, passes, why = spline_with_repair(
-            poly, self.valid, self.params.path_step_rad, self.params.repair_passes
+        samples, knots, passes, why = smooth_and_check(
+            poly,
+            self.valid,
+            step=self.params.path_step_rad,
+            deviation=self.params.smoothing_deviation_rad,
+            passes=self.params.repair_passes,
         )
         if why:
             return PlanResult(PlanStatus.SPLINE_REPAIR_FAILED, why, self.name, nodes_q_rad=poly)
@@ -575,7 +560,7 @@ def _verify_clearance(
         )
     return PlanResult(
         PlanStatus.SUCCESS,
-        f"path found ({passes} spline repair passes)",
+        f"path found ({passes} smoothing repair passes)",
         planner,
         q5d,
         tip,
@@ -652,8 +637,12 @@ class PositionSpacePlanner(_RoadmapPlanner):
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
         poly_x = poly_or_none
         step_mm = 0.5 * self.params.edge_step_mm
-        samples, knots, passes, why = spline_with_repair(
-            poly_x, self.valid, step_mm, self.params.repair_passes
+        samples, knots, passes, why = smooth_and_check(
+            poly_x,
+            self.valid,
+            step=step_mm,
+            deviation=self.params.smoothing_deviation_mm,
+            passes=self.params.repair_passes,
         )
         poly_q = self.kin.ik(poly_x).q5d_rad[:, :3]
         if why:

@@ -13,7 +13,6 @@ from planning.planner import (
     PlanStatus,
     PositionSpacePlanner,
     make_planner,
-    spline_with_repair,
 )
 from planning.scene import AnalyticScene
 from planning.validity import config_codes
@@ -146,33 +145,12 @@ def test_bad_endpoints_give_a_status_and_a_reason(planners, kind, scene) -> None
     assert res.status == PlanStatus.GOAL_INVALID and "above the port" in res.reason
 
 
-def test_spline_repair_pulls_an_overshooting_spline_back() -> None:
-    """A natural spline through a U-shaped polyline overshoots its corners into a disc."""
-    poly = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    centre, radius = np.array([1.3, 0.5]), 0.25
-
-    def validate(p: np.ndarray) -> np.ndarray:
-        return (np.linalg.norm(p - centre, axis=1) < radius).astype(np.int_) * 4
-
-    # the polyline itself keeps out of the disc
-    t = np.linspace(0, 1, 50)[:, None]
-    dense = np.concatenate([poly[i] + t * (poly[i + 1] - poly[i]) for i in range(3)])
-    assert not validate(dense).any()
-    samples, knots, passes, why = spline_with_repair(poly, validate, 0.005, passes=8)
-    assert why == "" and passes >= 1 and knots.shape[0] > poly.shape[0]
-    assert not validate(samples).any()
-    _, _, _, why0 = spline_with_repair(poly, validate, 0.005, passes=0)
-    assert "inside an organ" in why0
-
-
-def test_spline_handles_duplicate_and_single_points() -> None:
-    ok = lambda p: np.zeros(len(p), dtype=np.int_)  # noqa: E731
-    poly = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    samples, knots, _, why = spline_with_repair(poly, ok, 0.01, 2)
-    assert why == "" and knots.shape[0] == 2
-    assert np.allclose(samples[0], 0) and np.allclose(samples[-1], [1, 0, 0])
-    _, _, _, why = spline_with_repair(np.zeros((3, 3)), ok, 0.01, 2)
-    assert why == "path has a single point"
+def test_start_equal_to_goal_is_a_one_point_path(planners, scene) -> None:
+    p = planners["joint"]
+    x = np.array(scene.spec.default_start_mm)
+    res = p.plan(x, x)
+    assert res.ok, res.reason
+    assert res.q_rad.shape == (1, 5) and np.allclose(res.tip_mm[0], x, atol=1e-6)
 
 
 def test_make_planner_rejects_unknown_kind(kin, scene) -> None:
