@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import Delaunay, cKDTree
 
@@ -44,6 +44,7 @@ from planning.validity import (
     Invalid,
     config_codes,
     tip_codes,
+    tip_codes_and_ik,
 )
 
 FloatArray = NDArray[np.float64]
@@ -139,13 +140,20 @@ class PlanResult:
 
 @dataclass(frozen=True)
 class Roadmap:
-    """A built roadmap: ``nodes`` (n, d), undirected ``edges`` (E, 2) with ``costs`` (E,)."""
+    """A built roadmap: ``nodes`` (n, d), undirected ``edges`` (E, 2) with ``costs`` (E,).
+
+    ``adjacency`` is the symmetric cost graph in CSR form, built once: a query appends one
+    row for its start (:func:`_search_from`) instead of rebuilding the graph.
+    ``piece`` is the median edge length (the shortcut's cost quadrature step).
+    """
 
     nodes: FloatArray
     edges: IntArray
     costs: FloatArray
     tree: cKDTree
     stats: dict[str, float]
+    adjacency: csr_matrix
+    piece: float
 
 
 def _segment_samples(a: FloatArray, b: FloatArray, step: float) -> tuple[FloatArray, IntArray]:
@@ -167,10 +175,9 @@ def _delaunay_edges(tri: Delaunay) -> IntArray:
     return np.unique(e, axis=0)
 
 
-def _graph_path(
-    n_nodes: int, edges: IntArray, costs: FloatArray, src: int, dst: int
-) -> tuple[list[int], float]:
-    g = coo_matrix(
+def _adjacency(n_nodes: int, edges: IntArray, costs: FloatArray) -> csr_matrix:
+    """The symmetric CSR cost graph of undirected ``edges`` (E, 2) with ``costs`` (E,)."""
+    return coo_matrix(
         (
             np.concatenate([costs, costs]),
             (
@@ -180,13 +187,23 @@ def _graph_path(
         ),
         shape=(n_nodes, n_nodes),
     ).tocsr()
-    dist, pred = dijkstra(g, directed=True, indices=src, return_predecessors=True)
-    if not np.isfinite(dist[dst]):
-        return [], float("inf")
-    path = [dst]
-    while path[-1] != src:
-        path.append(int(pred[path[-1]]))
-    return path[::-1], float(dist[dst])
+
+
+def _search_from(
+    adjacency: csr_matrix, first: IntArray, first_cost: FloatArray
+) -> tuple[FloatArray, IntArray]:
+    """Dijkstra (scipy, C) from a virtual start joined to nodes ``first`` (k,) at costs
+    ``first_cost`` (k,): the cached graph plus one appended row, no rebuild. Returns
+    ``(dist (n,), predecessor (n,))``; a node reached straight from the start has
+    predecessor ``n`` (the start), unreached ones -9999."""
+    n = adjacency.shape[0]
+    order = np.argsort(first, kind="stable")
+    indptr = np.concatenate([adjacency.indptr, [adjacency.indptr[-1] + first.size]])
+    indices = np.concatenate([adjacency.indices, first[order]])
+    data = np.concatenate([adjacency.data, first_cost[order]])
+    g = csr_matrix((data, indices, indptr), shape=(n + 1, n + 1))
+    dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
+    return np.asarray(dist[:n]), np.asarray(pred[:n])
 
 
 def shortcut_path(
@@ -194,13 +211,17 @@ def shortcut_path(
     edge_cost: Callable[[FloatArray, FloatArray], FloatArray],
     edges_valid: Callable[[FloatArray, FloatArray], NDArray[np.bool_]],
     piece: float,
+    batch: int = 4,
 ) -> FloatArray:
     """Greedy shortcutting of a node path (K, d) that never raises its cost.
 
     From each kept node, the farthest later node whose straight segment is valid and whose
     cost (the edge cost summed over pieces of length ``<= piece``) does not exceed the
     path's cost between them becomes the next node. The cost is the planner's own (paper
-    Eq. edge or Eq. cost_x), so the result is a better solution of the same problem.
+    Eq. edge or Eq. cost_x), so the result is a better solution of the same problem. Costs
+    are cheap and come first, for all candidates at once; the dense validity checks run
+    only on the candidates that pass, farthest first, ``batch`` at a time, and stop at the
+    first valid one.
     """
     if nodes.shape[0] <= 2:
         return nodes
@@ -213,8 +234,6 @@ def shortcut_path(
     while i < last:
         nxt = i + 1
         cands = np.arange(last, i + 1, -1)
-        start = np.broadcast_to(nodes[i], (cands.size, nodes.shape[1]))
-        cands = cands[edges_valid(start, nodes[cands])]
         if cands.size:
             # every candidate's straight cost in one batch: pieces of length <= piece
             ends = nodes[cands]
@@ -226,9 +245,14 @@ def shortcut_path(
             t1 = ((k + 1) / n[owner])[:, None]
             d = ends[owner] - nodes[i]
             costs = np.add.reduceat(edge_cost(nodes[i] + t0 * d, nodes[i] + t1 * d), first)
-            better = np.flatnonzero(costs <= cum[cands] - cum[i])
-            if better.size:
-                nxt = int(cands[better[0]])
+            better = cands[costs <= cum[cands] - cum[i]]
+            for s in range(0, better.size, batch):
+                chunk = better[s : s + batch]
+                start = np.broadcast_to(nodes[i], (chunk.size, nodes.shape[1]))
+                ok = edges_valid(start, nodes[chunk])
+                if ok.any():
+                    nxt = int(chunk[int(np.argmax(ok))])
+                    break
         out.append(nxt)
         i = nxt
     return nodes[out]
@@ -316,6 +340,7 @@ class _RoadmapPlanner:
         cut = float(np.mean(~valid))
         edges = edges[valid]
         costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        lengths = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
         self._roadmap = Roadmap(
             nodes,
             edges,
@@ -327,6 +352,8 @@ class _RoadmapPlanner:
                 "edges_cut_fraction": cut,
                 **stats,
             },
+            _adjacency(nodes.shape[0], edges, costs),
+            float(np.median(lengths)) if lengths.size else 1.0,
         )
         return self._roadmap
 
@@ -338,42 +365,80 @@ class _RoadmapPlanner:
         """The built roadmap (built on first use)."""
         return self._roadmap if self._roadmap is not None else self.build()
 
-    def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
-        _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
-        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
-        ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
-        idx = idx[ok]
-        return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
-
     def _search(self, start: FloatArray, goal: FloatArray) -> tuple[FloatArray | None, float, str]:
-        """Insert the exact endpoints, run Dijkstra, shortcut: (node path, cost, reason)."""
+        """Join the exact endpoints, search, shortcut: (node path, cost, reason).
+
+        The endpoints join the cached graph through their ``connect_k`` nearest nodes (and
+        each other), at paper Eq. edge costs; those joining edges are checked lazily (as
+        LazyPRM does): only the ones on the best path are checked densely, and a failing one
+        is dropped and the search repeated. Roadmap edges were all checked at build time,
+        so the result is the same best path over valid edges as checking every joining edge
+        first, with two dense checks instead of ``2 connect_k + 1`` in the usual case.
+        """
         rm = self.roadmap
         n = rm.nodes.shape[0]
-        s_idx, s_cost = self._connect(rm, start)
-        t_idx, t_cost = self._connect(rm, goal)
-        edges = [
-            rm.edges,
-            np.column_stack([np.full(s_idx.size, n), s_idx]),
-            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
-        ]
-        costs = [rm.costs, s_cost, t_cost]
-        if self._edges_valid(start[None], goal[None])[0]:
-            edges.append(np.array([[n, n + 1]]))
-            costs.append(self.edge_cost(start[None], goal[None]))
-        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
-        if not path:
-            return (
-                None,
-                cost,
-                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
-            )
-        poly = np.vstack([rm.nodes, start, goal])[path]
+        k = min(self.params.connect_k, n)
+        s_nn = np.atleast_1d(np.asarray(rm.tree.query(start, k=k)[1], dtype=np.int_))
+        t_nn = np.atleast_1d(np.asarray(rm.tree.query(goal, k=k)[1], dtype=np.int_))
+        a = np.vstack([np.broadcast_to(start, (k, 3)), np.broadcast_to(goal, (k, 3)), start])
+        b = np.vstack([rm.nodes[s_nn], rm.nodes[t_nn], goal])
+        cost = self.edge_cost(a, b)
+        s_cost, t_cost, direct_cost = cost[:k], cost[k : 2 * k], float(cost[-1])
+        s_state = np.zeros(k, dtype=np.int_)  # 0 unchecked, 1 valid, -1 invalid
+        t_state = np.zeros(k, dtype=np.int_)
+        direct_state = 0
+        dist = pred = None
+        while True:
+            if dist is None or pred is None:
+                live = s_state >= 0
+                if not live.any():
+                    dist, pred = np.full(n, np.inf), np.full(n, -9999)
+                else:
+                    dist, pred = _search_from(rm.adjacency, s_nn[live], s_cost[live])
+            total = np.where(t_state >= 0, dist[t_nn] + t_cost, np.inf)
+            j = int(np.argmin(total))
+            via_direct = direct_state >= 0 and direct_cost <= total[j]
+            if not via_direct and not np.isfinite(total[j]):
+                joined_s, joined_t = int(np.sum(s_state >= 0)), int(np.sum(t_state >= 0))
+                return (
+                    None,
+                    float("inf"),
+                    f"no roadmap path (start joins {joined_s} nodes, goal {joined_t})",
+                )
+            if via_direct:
+                if direct_state == 0:
+                    direct_state = 1 if self._edges_valid(start[None], goal[None])[0] else -1
+                    if direct_state < 0:
+                        continue
+                return np.vstack([start, goal]), direct_cost, ""
+            # the node path to t_nn[j]; its first node joins the start
+            path = [int(t_nn[j])]
+            while pred[path[-1]] != n:
+                path.append(int(pred[path[-1]]))
+            path.reverse()
+            si = int(np.flatnonzero(s_nn == path[0])[0])  # the k nearest are distinct
+            checks = []
+            if s_state[si] == 0:
+                checks.append(("s", si, start, rm.nodes[path[0]]))
+            if t_state[j] == 0:
+                checks.append(("t", j, goal, rm.nodes[path[-1]]))
+            if checks:
+                ok = self._edges_valid(
+                    np.stack([c[2] for c in checks]), np.stack([c[3] for c in checks])
+                )
+                for (side, idx, _, _), good in zip(checks, ok, strict=True):
+                    state = s_state if side == "s" else t_state
+                    state[idx] = 1 if good else -1
+                    if side == "s" and not good:
+                        dist = pred = None  # the start's joins changed: search again
+                if not ok.all():
+                    continue
+            poly = np.vstack([start, rm.nodes[path], goal])
+            cost_total = float(total[j])
+            break
         if self.params.shortcut:
-            piece = float(
-                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
-            )
-            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, piece)
-        return poly, cost, ""
+            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, rm.piece)
+        return poly, cost_total, ""
 
 
 class JointSpacePlanner(_RoadmapPlanner):
@@ -469,6 +534,10 @@ class JointSpacePlanner(_RoadmapPlanner):
                     f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
                     self.name,
                 )
+        return self._plan_valid(qs, qt)
+
+    def _plan_valid(self, qs: FloatArray, qt: FloatArray) -> PlanResult:
+        """Search, smooth and verify between two valid configurations (3,) rad."""
         poly_or_none, cost, why_not = self._search(qs, qt)
         if poly_or_none is None:
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
@@ -495,44 +564,48 @@ class JointSpacePlanner(_RoadmapPlanner):
 
     def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
         """Plan between two tip positions (3,) mm in the patient frame."""
-        ends = []
-        for x, status in (
-            (tip_start_mm, PlanStatus.START_UNREACHABLE),
-            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
-        ):
-            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
-            if isinstance(pre, PlanResult):
-                return pre
-            ends.append(pre)
-        return self.plan_joints(ends[0], ends[1])
+        ends = _endpoints_check(self.kin, self.check_scene, tip_start_mm, tip_goal_mm, self.name)
+        if isinstance(ends, PlanResult):
+            return ends
+        # the tip test above is the configuration test of plan_joints (same scene, IK within
+        # all five limits), so the search starts at once
+        return self._plan_valid(ends[0], ends[1])
 
 
-def _endpoint_check(
-    kin: SaroaKinematics,
-    check_scene: Scene,
-    x: FloatArray,
-    unreachable: PlanStatus,
-    planner: str,
-) -> FloatArray | PlanResult:
-    label = "start" if unreachable == PlanStatus.START_UNREACHABLE else "goal"
-    xv = np.asarray(x, dtype=np.float64).reshape(-1)
-    if xv.shape != (3,) or not np.all(np.isfinite(xv)):
-        return PlanResult(PlanStatus.INVALID_INPUT, f"{label} must be 3 finite numbers", planner)
-    code = int(tip_codes(kin, check_scene, xv[None])[0])
-    where = f"{label} ({xv[0]:.1f}, {xv[1]:.1f}, {xv[2]:.1f}) mm"
-    if code in (Invalid.COLLISION, Invalid.ABOVE_PORT, Invalid.INSERTION):
-        status = PlanStatus.START_INVALID if label == "start" else PlanStatus.GOAL_INVALID
-        return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
-    if code:
-        res = kin.ik(xv[None])
+def _endpoints_check(
+    kin: SaroaKinematics, check_scene: Scene, start: FloatArray, goal: FloatArray, planner: str
+) -> tuple[FloatArray, FloatArray] | PlanResult:
+    """Both endpoints (3,) mm checked in one batch: their ``q1..q3`` (2, 3) rad, or the
+    failure (start first) with its status and reason."""
+    pts = []
+    for label, x in (("start", start), ("goal", goal)):
+        xv = np.asarray(x, dtype=np.float64).reshape(-1)
+        if xv.shape != (3,) or not np.all(np.isfinite(xv)):
+            return PlanResult(
+                PlanStatus.INVALID_INPUT, f"{label} must be 3 finite numbers", planner
+            )
+        pts.append(xv)
+    x2 = np.stack(pts)
+    codes, res = tip_codes_and_ik(kin, check_scene, x2)
+    for i, label in enumerate(("start", "goal")):
+        code = int(codes[i])
+        if code == 0:
+            continue
+        xv = x2[i]
+        where = f"{label} ({xv[0]:.1f}, {xv[1]:.1f}, {xv[2]:.1f}) mm"
+        if code in (Invalid.COLLISION, Invalid.ABOVE_PORT, Invalid.INSERTION):
+            status = PlanStatus.START_INVALID if i == 0 else PlanStatus.GOAL_INVALID
+            return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
         detail = (
-            kin.limit_violation(res.q5d_rad[0])
+            kin.limit_violation(res.q5d_rad[i])
             if code == Invalid.JOINT_LIMIT
-            else IK_REASONS[IKStatus(int(res.status[0]))]
+            else IK_REASONS[IKStatus(int(res.status[i]))]
         )
         msg = f"{where}: {INVALID_REASONS[Invalid(code)]}" + (f" ({detail})" if detail else "")
-        return PlanResult(unreachable, msg, planner)
-    return np.asarray(kin.ik(xv[None]).q5d_rad[0, :3])
+        status = PlanStatus.START_UNREACHABLE if i == 0 else PlanStatus.GOAL_UNREACHABLE
+        return PlanResult(status, msg, planner)
+    q = np.asarray(res.q5d_rad[:, :3])
+    return q[0], q[1]
 
 
 def _verify_clearance(
@@ -547,10 +620,9 @@ def _verify_clearance(
     passes: int,
     cost: float,
 ) -> PlanResult:
-    clear = scene.min_clearance_mm(tip)
-    worst_name = min(clear, key=lambda k: clear[k][0])
-    worst, i = clear[worst_name]
-    if worst < params.min_clearance_mm:
+    low = scene.clearance_below_mm(tip, params.min_clearance_mm)
+    if low is not None:
+        worst_name, worst, i = low
         return PlanResult(
             PlanStatus.CLEARANCE_TOO_LOW,
             f"clearance to {worst_name} {worst:.2f} mm < {params.min_clearance_mm:.2f} mm "
@@ -622,16 +694,11 @@ class PositionSpacePlanner(_RoadmapPlanner):
 
     def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
         """Plan between two tip positions (3,) mm in the patient frame."""
-        ends = []
-        for x, status in (
-            (tip_start_mm, PlanStatus.START_UNREACHABLE),
-            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
-        ):
-            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
-            if isinstance(pre, PlanResult):
-                return pre
-            ends.append(np.asarray(x, dtype=np.float64).reshape(3))
-        xs, xt = ends
+        ends = _endpoints_check(self.kin, self.check_scene, tip_start_mm, tip_goal_mm, self.name)
+        if isinstance(ends, PlanResult):
+            return ends
+        xs = np.asarray(tip_start_mm, dtype=np.float64).reshape(3)
+        xt = np.asarray(tip_goal_mm, dtype=np.float64).reshape(3)
         poly_or_none, cost, why_not = self._search(xs, xt)
         if poly_or_none is None:
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)

@@ -112,6 +112,13 @@ class Scene(Protocol):
         """Minimum clearance over the samples and its index, per surface."""
         ...
 
+    def clearance_below_mm(
+        self, tip_mm_patient: FloatArray, limit_mm: float
+    ) -> tuple[str, float, int] | None:
+        """``None`` if tip and shaft keep at least ``limit_mm`` from every surface at every
+        sample; else the surface with the lowest clearance, its exact minimum and where."""
+        ...
+
     def export(self) -> dict[str, object]:
         """Plain data describing the scene, for independent checks."""
         ...
@@ -266,18 +273,16 @@ class Ellipsoid:
         best = np.minimum(dist(tv[:, None])[:, 0], fvals.min(axis=1))
         return np.asarray(best)
 
-    def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
-        """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
+    def segment_distance_bounds_mm(
+        self, a_mm: FloatArray, b_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper bounds (N,), (N,) on :meth:`segment_distance_mm`, cheaply.
 
-        The circumscribed and inscribed spheres, and the ellipsoidal radius, bound the
-        distance from below and above, so only segments whose lower bound beats the best
-        upper bound are solved exactly.
+        The circumscribed and inscribed spheres, and the ellipsoidal radius: with ``u`` the
+        smallest ``|D^-1 (x - c)|`` on the segment, ``r_min (u - 1) <= distance <= r_max
+        (u - 1)`` (triangle inequality in the ``D^-1`` norm) for segments outside (u >= 1).
         """
         a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
-        if self.is_sphere:
-            d = self.segment_distance_mm(a, b)
-            i = int(np.argmin(d))
-            return float(d[i]), i
         outer = Ellipsoid(
             self.name, self.kind, self.center_mm, np.full(3, self.radii_mm.max()), self.forbidden
         )
@@ -286,9 +291,6 @@ class Ellipsoid:
         )
         lower = outer.segment_distance_mm(a, b)
         upper = inner.segment_distance_mm(a, b)
-        # Scaled-space bounds: with u the smallest ellipsoidal radius |D^-1 (x - c)| on the
-        # segment, r_min (u - 1) <= distance <= r_max (u - 1) (triangle inequality in the
-        # D^-1 norm), for segments outside the ellipsoid (u >= 1).
         sa = (a - self.center_mm) / self.radii_mm
         sab = (b - a) / self.radii_mm
         t = np.clip(
@@ -300,10 +302,44 @@ class Ellipsoid:
         outside = u >= 1.0
         lower = np.where(outside, np.maximum(lower, self.radii_mm.min() * (u - 1.0)), lower)
         upper = np.where(outside, np.minimum(upper, self.radii_mm.max() * (u - 1.0)), upper)
+        return np.asarray(lower), np.asarray(upper)
+
+    def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
+        """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
+
+        Only segments whose lower bound (:meth:`segment_distance_bounds_mm`) beats the best
+        upper bound are solved exactly.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        if self.is_sphere:
+            d = self.segment_distance_mm(a, b)
+            i = int(np.argmin(d))
+            return float(d[i]), i
+        lower, upper = self.segment_distance_bounds_mm(a, b)
         cand = np.flatnonzero(lower <= upper.min())
         d = self.segment_distance_mm(a[cand], b[cand])
         j = int(np.argmin(d))
         return float(d[j]), int(cand[j])
+
+    def segment_distance_below_mm(
+        self, a_mm: FloatArray, b_mm: FloatArray, limit_mm: float
+    ) -> tuple[float, int] | None:
+        """``None`` if every segment keeps ``limit_mm``; else the exact minimum and where.
+
+        Only segments whose lower bound is below the limit are solved exactly.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        if self.is_sphere:
+            d = self.segment_distance_mm(a, b)
+            i = int(np.argmin(d))
+            return (float(d[i]), i) if d[i] < limit_mm else None
+        lower, _ = self.segment_distance_bounds_mm(a, b)
+        cand = np.flatnonzero(lower < limit_mm)
+        if cand.size == 0:
+            return None
+        d = self.segment_distance_mm(a[cand], b[cand])
+        j = int(np.argmin(d))
+        return (float(d[j]), int(cand[j])) if d[j] < limit_mm else None
 
 
 def _eberly_root(
@@ -525,6 +561,37 @@ class AnalyticScene(RayCastScene):
                 i = int(np.argmin(d))
                 out[p.name] = (float(d[i]), i)
         return out
+
+    def clearance_below_mm(
+        self, tip_mm_patient: FloatArray, limit_mm: float
+    ) -> tuple[str, float, int] | None:
+        """``None`` if every sample keeps ``limit_mm``; else the worst surface, its exact
+        minimum clearance and the sample's index (the same check as
+        :meth:`min_clearance_mm` against a limit).
+
+        Only samples whose lower bound on the clearance is below the limit are solved
+        exactly: for an organ the bounds of :meth:`Ellipsoid.min_segment_distance_mm`; for
+        the cavity wall ``r_min (1 - u)`` with ``u = |D^-1 (x - c)|`` the ellipsoidal radius
+        (a point inside with ``u < 1`` is at least that far from the surface).
+        """
+        tips = np.atleast_2d(tip_mm_patient)
+        worst: tuple[str, float, int] | None = None
+        for p in self.primitives:
+            if p.forbidden == "inside":
+                port = np.broadcast_to(self.port_mm, tips.shape)
+                hit = p.segment_distance_below_mm(port, tips, limit_mm)
+            else:
+                u = np.linalg.norm((tips - p.center_mm) / p.radii_mm, axis=1)
+                cand = np.flatnonzero(p.radii_mm.min() * (1.0 - u) < limit_mm)
+                hit = None
+                if cand.size:
+                    d = p.signed_distance_mm(tips[cand])
+                    j = int(np.argmin(d))
+                    if d[j] < limit_mm:
+                        hit = (float(d[j]), int(cand[j]))
+            if hit is not None and (worst is None or hit[0] < worst[1]):
+                worst = (p.name, hit[0], hit[1])
+        return worst
 
     def export(self) -> dict[str, object]:
         """A plain-data description that any tool can check a path against."""

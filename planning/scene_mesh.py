@@ -1008,6 +1008,14 @@ class MeshScene(RayCastScene):
             out[name] = (float(d[i]), i)
         return out
 
+    def clearance_below_mm(
+        self, tip_mm_patient: FloatArray, limit_mm: float
+    ) -> tuple[str, float, int] | None:
+        """``None`` if every sample keeps ``limit_mm`` from every surface; else the worst
+        surface, its minimum clearance and where (from :meth:`min_clearance_mm`)."""
+        name, (d, i) = min(self.min_clearance_mm(tip_mm_patient).items(), key=lambda kv: kv[1][0])
+        return (name, d, i) if d < limit_mm else None
+
     def export(self) -> dict[str, object]:
         """Plain data (JSON-ready) with the full geometry, for independent checks."""
         surfaces: list[dict[str, object]] = []

@@ -14,7 +14,7 @@ import enum
 import numpy as np
 from numpy.typing import NDArray
 
-from planning.kinematics import IKStatus, SaroaKinematics
+from planning.kinematics import IKResult, IKStatus, SaroaKinematics
 from planning.scene import Scene
 
 FloatArray = NDArray[np.float64]
@@ -66,6 +66,13 @@ def config_codes(kin: SaroaKinematics, scene: Scene, q_rad: FloatArray) -> IntAr
 
 def tip_codes(kin: SaroaKinematics, scene: Scene, tip_mm: FloatArray) -> IntArray:
     """:class:`Invalid` code per tip point (N, 3) mm, including reachability, (N,)."""
+    return tip_codes_and_ik(kin, scene, tip_mm)[0]
+
+
+def tip_codes_and_ik(
+    kin: SaroaKinematics, scene: Scene, tip_mm: FloatArray
+) -> tuple[IntArray, IKResult]:
+    """:func:`tip_codes` and the ``K^-1`` it was computed from (one IK for both)."""
     x = np.atleast_2d(tip_mm)
     code = _tip_codes(kin, scene, x)
     res = kin.ik(x)
@@ -73,4 +80,4 @@ def tip_codes(kin: SaroaKinematics, scene: Scene, tip_mm: FloatArray) -> IntArra
     limit = res.status == IKStatus.JOINT_LIMIT
     code[unreach & limit] = Invalid.JOINT_LIMIT
     code[unreach & ~limit] = Invalid.UNREACHABLE
-    return code
+    return code, res

@@ -220,3 +220,30 @@ def test_the_ellipsoid_root_converges_fast_to_a_closest_point(
     d = y - x
     cross = np.linalg.norm(np.cross(d, n), axis=1)
     assert np.all(cross <= 1e-7 * (1.0 + np.linalg.norm(d, axis=1))), cross.max()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.sampled_from(["bladder", "cholecystectomy"]),
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 40.0),
+)
+def test_clearance_below_agrees_with_the_exact_minimum(name: str, seed: int, limit: float) -> None:
+    """The planner's pruned check is the exact minimum clearance compared with a limit."""
+    s = load_builtin_scene(name)
+    rng = np.random.default_rng(seed)
+    # a wiggly tip path below the port, partly through organs and past the wall
+    n = 60
+    start = s.port_mm + rng.uniform([-150, -150, -200], [150, 150, -20])
+    walk = np.cumsum(rng.normal(scale=6.0, size=(n, 3)), axis=0)
+    tips = start + walk
+    tips[:, 2] = np.minimum(tips[:, 2], s.port_mm[2] - 5.0)
+    exact = s.min_clearance_mm(tips)
+    name_min, (d_min, i_min) = min(exact.items(), key=lambda kv: kv[1][0])
+    got = s.clearance_below_mm(tips, limit)
+    if d_min >= limit:
+        assert got is None
+    else:
+        assert got is not None
+        assert got[0] == name_min and np.isclose(got[1], d_min, atol=1e-9)
+        assert exact[got[0]][0] == pytest.approx(got[1], abs=1e-9)
