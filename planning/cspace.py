@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import Delaunay, cKDTree
+from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from planning.kinematics import IKStatus, SaroaKinematics
 from planning.scene import AnalyticScene, Scene
@@ -220,16 +220,45 @@ def discrete_curvature(
     return gauss, mean
 
 
-def free_side_normals(kin: SaroaKinematics, mesh: BoundaryMesh, step_mm: float = 1.0) -> FloatArray:
-    """Unit vectors in joint space from each boundary vertex toward free space, (M, 3).
+def _ray_image_directions(kin: SaroaKinematics, mesh: BoundaryMesh, step_mm: float) -> FloatArray:
+    """``K^-1(x - step e) - K^-1(x)`` per vertex (M, 3): the image of the ray toward the port.
 
-    Free space is toward the port along each ray (the scene is star-shaped), so the
-    normal is the direction of ``K^-1(x - step e) - K^-1(x)``.
+    It points into free space (the scene is star-shaped) but is not the surface normal
+    (a median 50 deg off ``grad Phi`` on the paper's scenes); only its side is used.
     """
     x_in = mesh.x_mm - step_mm * mesh.directions
     q_in = kin.ik(x_in).q5d_rad[:, :3]
-    v = q_in - mesh.q_rad
-    return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
+    return np.asarray(q_in - mesh.q_rad)
+
+
+def free_side_normals(
+    kin: SaroaKinematics, mesh: BoundaryMesh, scene: Scene | None = None, step_mm: float = 1.0
+) -> FloatArray:
+    """Unit normals of ``dQ_a`` in joint space pointing into free space, (M, 3).
+
+    With an :class:`AnalyticScene`: ``grad Phi / |grad Phi|`` of the implicit surface
+    ``Phi(q) = F(K(q))`` (positive on the free side), exact. Otherwise (mesh scenes): the
+    area-weighted normals of the joint-space triangulation's faces around each vertex,
+    turned to the side of the ray's image toward the port (free space, the scene being
+    star-shaped); vertices in no triangle take the ray's image itself.
+    """
+    if isinstance(scene, AnalyticScene):
+        g, _ = implicit_in_joint_space(scene, kin, mesh)
+        return np.asarray(g / np.linalg.norm(g, axis=1, keepdims=True))
+    q, t = mesh.q_rad, mesh.triangles
+    ray = _ray_image_directions(kin, mesh, step_mm)
+    ray = np.where(np.isfinite(ray), ray, 0.0)
+    acc = np.zeros_like(q)
+    if t.shape[0]:
+        face = np.cross(q[t[:, 1]] - q[t[:, 0]], q[t[:, 2]] - q[t[:, 0]])  # |face| = 2 area
+        side = np.einsum("ni,ni->n", face, ray[t[:, 0]] + ray[t[:, 1]] + ray[t[:, 2]])
+        face *= np.where(side < 0.0, -1.0, 1.0)[:, None]  # each face turned to free space
+        for k in range(3):
+            np.add.at(acc, t[:, k], face)
+    lone = np.linalg.norm(acc, axis=1) <= 1e-300
+    acc[lone] = ray[lone]
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.asarray(acc / np.where(norm > 0.0, norm, 1.0))
 
 
 @dataclass(frozen=True)
@@ -365,95 +394,211 @@ def _farthest_point_seeds(points: FloatArray, k: int) -> IntArray:
     return np.asarray(chosen, dtype=np.int_)
 
 
+def _csr_neighbours(m: int, edges: IntArray) -> tuple[IntArray, IntArray]:
+    """Undirected ``edges`` (E, 2) over ``m`` vertices as CSR ``(indptr (m + 1,), indices)``."""
+    both = np.concatenate([edges, edges[:, ::-1]]) if edges.size else np.zeros((0, 2), int)
+    order = np.lexsort((both[:, 1], both[:, 0])) if both.size else np.zeros(0, int)
+    both = both[order]
+    deg = np.bincount(both[:, 0], minlength=m) if both.size else np.zeros(m, int)
+    return np.concatenate([[0], np.cumsum(deg)]).astype(np.int_), both[:, 1].astype(np.int_)
+
+
+def _delaunay_graph_edges(points: FloatArray) -> IntArray:
+    """Edges (E, 2) of the 3-D Delaunay graph of ``points`` (K, 3), local indices.
+
+    Below 5 points, or where Qhull finds them degenerate (coplanar), every pair is an edge
+    (a complete graph: trivially exact, and such groups are tiny). Points Qhull leaves out
+    of the triangulation as coincident ("coplanar" in its terms) are joined to the vertices
+    of the simplex that contains them.
+    """
+    k = points.shape[0]
+    if k < 5:
+        i, j = np.triu_indices(k, 1)
+        return np.column_stack([i, j]).astype(np.int_)
+    try:
+        tri = Delaunay(points)
+    except QhullError:
+        i, j = np.triu_indices(k, 1)
+        return np.column_stack([i, j]).astype(np.int_)
+    indptr, indices = tri.vertex_neighbor_vertices
+    src = np.repeat(np.arange(k), np.diff(indptr))
+    e = [np.column_stack([src, indices])]
+    if tri.coplanar.size:
+        pts, simp = tri.coplanar[:, 0], tri.coplanar[:, 1]
+        for c in range(tri.simplices.shape[1]):
+            e.append(np.column_stack([pts, tri.simplices[simp, c]]))
+    edges = np.concatenate(e)
+    edges = np.sort(edges, axis=1)
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    return np.unique(edges, axis=0).astype(np.int_)
+
+
 @dataclass
 class GreedyNearest:
-    """Paper Algorithm 1: greedy descent on each convex patch, min over patches.
+    """Paper Algorithm 1: greedy descent on each patch's graph, the minimum over patches.
 
-    Each patch keeps a padded neighbour table; descent moves to the closest neighbour
-    while that is closer, for all queries and patches at once. Concave vertices (not in
-    any patch) are searched exhaustively, so the result is exact wherever greedy descent
-    on the patches is.
+    ``patch`` (M,) labels vertices with their non-concave patch (paper Sec. "Calculation
+    method", step 2); label -1 (the concave remainder) is one more group, searched the same
+    way. For each group and query, descent starts at the nearest of ``seeds`` well-spread
+    vertices (``q_init``, line 5) and moves to the closest neighbour while that is closer
+    (lines 6-18); the query's answer is the best group's (lines 19-21).
+
+    ``graph`` chooses the graph ``E_{a,i}`` of each group:
+
+    * ``"delaunay"`` (default): the 3-D Delaunay graph of the group's points, as the paper
+      builds its graphs ("applying Delaunay triangulation to the point set"). Greedy
+      descent on a Delaunay graph is *exact*, whatever the shape: if vertex ``p`` is not the
+      nearest to ``q``, the segment ``p q`` leaves ``p``'s Voronoi cell through a facet
+      shared with a Delaunay neighbour ``p'``; at that point ``z``, ``|z - p'| = |z - p|``,
+      so ``|q - p'| <= |q - z| + |z - p'| = |q - p|`` (strictly, but for ties). So every
+      group's descent ends at its nearest vertex, and the minimum over groups is ``q_a``.
+    * ``"surface"``: the boundary mesh's own edges ``edges`` (E, 2) restricted to each patch
+      (the reading the code had before). On a convex surface the continuous distance has a
+      single local minimum, but on the mesh descent stops at vertices that are local minima
+      only of the graph: on patch edges (a patch is not geodesically convex) and within a
+      mesh spacing of the surface. It misses 15-19 % of free queries (benchmark).
+
+    Groups are visited in the order of a lower bound on their distance (over the group's
+    seeds, the seed's distance less the radius of its cell: every member lies within that
+    radius of its nearest seed) and skipped once that bound cannot beat the best distance
+    found, which changes no result. ``last_distance_evaluations`` counts the
+    point distances the last :meth:`query` computed (brute force: ``M`` per query).
     """
 
     points_rad: FloatArray
     patch: IntArray
     edges: IntArray
     seeds: int = 8
-    _neighbours: IntArray = field(init=False)
-    _starts: IntArray = field(init=False)
-    _seed_vertex: IntArray = field(init=False)
-    _seed_patch: IntArray = field(init=False)
-    _remainder: IntArray = field(init=False)
+    graph: str = "delaunay"
+    last_distance_evaluations: int = field(init=False, default=0)
+    _indptr: IntArray = field(init=False)
+    _indices: IntArray = field(init=False)
+    _nbr_pts: FloatArray = field(init=False)  # (E, 3) neighbour coordinates, CSR order
+    _group_seeds: IntArray = field(init=False)  # (G, S) vertex ids, padded by repetition
+    _radius: FloatArray = field(init=False)  # (G, S) radius of each seed's cell
+    _remainder: IntArray = field(init=False)  # searched exhaustively ("surface" only)
 
     def __post_init__(self) -> None:
-        m = self.points_rad.shape[0]
-        e = self.edges
-        same = (self.patch[e[:, 0]] == self.patch[e[:, 1]]) & (self.patch[e[:, 0]] >= 0)
-        e = e[same]
-        both = np.concatenate([e, e[:, ::-1]])
-        order = np.argsort(both[:, 0], kind="stable")
-        both = both[order]
-        deg = np.bincount(both[:, 0], minlength=m)
-        width = max(int(deg.max(initial=0)), 1)
-        nb = np.tile(np.arange(m)[:, None], (1, width))  # pad with self
-        start = np.concatenate([[0], np.cumsum(deg)[:-1]])
-        col = np.arange(len(both)) - start[both[:, 0]]
-        nb[both[:, 0], col] = both[:, 1]
-        self._neighbours = nb
-        starts: list[IntArray] = []
-        for pid in range(int(self.patch.max(initial=-1)) + 1):
-            members = np.flatnonzero(self.patch == pid)
-            starts.append(members[_farthest_point_seeds(self.points_rad[members], self.seeds)])
-        self._seed_vertex = np.concatenate(starts) if starts else np.zeros(0, dtype=np.int_)
-        self._seed_patch = (
-            np.concatenate([np.full(len(s), i) for i, s in enumerate(starts)])
-            if starts
-            else np.zeros(0, dtype=np.int_)
+        if self.graph not in ("delaunay", "surface"):
+            raise ValueError(f"graph must be 'delaunay' or 'surface', got {self.graph!r}")
+        pts = np.asarray(self.points_rad, dtype=np.float64)
+        m = pts.shape[0]
+        labels = np.asarray(self.patch, dtype=np.int_)
+        group_ids = [int(g) for g in np.unique(labels) if g >= 0]
+        if np.any(labels < 0):
+            group_ids.append(-1)
+        edge_parts: list[IntArray] = []
+        seeds: list[IntArray] = []
+        radii: list[FloatArray] = []
+        for gid in group_ids:
+            members = np.flatnonzero(labels == gid)
+            if self.graph == "delaunay":
+                local = _delaunay_graph_edges(pts[members])
+                edge_parts.append(members[local])
+            chosen = members[_farthest_point_seeds(pts[members], self.seeds)]
+            seeds.append(np.resize(chosen, self.seeds))
+            # each seed's cell radius: every member is within it of its nearest seed
+            dist = np.linalg.norm(pts[members][:, None, :] - pts[chosen][None], axis=2)
+            cell = np.argmin(dist, axis=1)
+            r = np.zeros(chosen.size)
+            np.maximum.at(r, cell, dist[np.arange(members.size), cell])
+            radii.append(np.resize(r, self.seeds))
+        if self.graph == "surface":
+            e = np.asarray(self.edges, dtype=np.int_).reshape(-1, 2)
+            same = (labels[e[:, 0]] == labels[e[:, 1]]) & (labels[e[:, 0]] >= 0)
+            edge_parts.append(e[same])
+            # the remainder is searched exhaustively in this variant (as before)
+            if -1 in group_ids:
+                k = group_ids.index(-1)
+                del group_ids[k], seeds[k], radii[k]
+        all_edges = np.concatenate(edge_parts) if edge_parts else np.zeros((0, 2), np.int_)
+        self._indptr, self._indices = _csr_neighbours(m, all_edges)
+        self._nbr_pts = pts[self._indices]
+        self._group_seeds = (
+            np.stack(seeds) if seeds else np.zeros((0, max(self.seeds, 1)), dtype=np.int_)
         )
-        self._starts = np.asarray([s[0] for s in starts], dtype=np.int_)
-        self._remainder = np.flatnonzero(self.patch < 0)
+        self._radius = (
+            np.stack(radii) if radii else np.zeros((0, max(self.seeds, 1)), dtype=np.float64)
+        )
+        self._remainder = (
+            np.flatnonzero(labels < 0) if self.graph == "surface" else np.zeros(0, np.int_)
+        )
 
     @property
     def n_patches(self) -> int:
-        """Number of convex patches searched greedily."""
-        return len(self._starts)
+        """Number of groups searched greedily."""
+        return int(self._group_seeds.shape[0])
 
-    def query(self, queries_rad: FloatArray, max_steps: int = 10_000) -> NearestResult:
-        """``q_a`` for queries (N, 3): greedy per patch, exhaustive on the remainder."""
-        q = np.atleast_2d(queries_rad)
+    def _descend(self, q: FloatArray, cur: IntArray) -> tuple[IntArray, FloatArray, int]:
+        """Steepest descent on the graph from vertices ``cur`` (A,) toward queries (A, 3).
+
+        Per step, the active queries' neighbour lists are one flat gather from the
+        neighbours' coordinates stored in CSR order; the closest neighbour of each list is
+        its first position attaining the list's minimum.
+        """
+        pts = self.points_rad
+        cur = cur.copy()
+        cur_d2 = np.sum((pts[cur] - q) ** 2, axis=1)
+        evals = cur.size
+        act = np.flatnonzero(self._indptr[cur + 1] > self._indptr[cur])
+        while act.size:
+            v = cur[act]
+            lo = self._indptr[v]
+            deg = self._indptr[v + 1] - lo
+            first = np.concatenate([[0], np.cumsum(deg)[:-1]])
+            pos = np.arange(int(deg.sum())) + np.repeat(lo - first, deg)
+            diff = self._nbr_pts[pos] - np.repeat(q[act], deg, axis=0)
+            d2 = np.einsum("ij,ij->i", diff, diff)
+            evals += int(d2.size)
+            seg_min = np.minimum.reduceat(d2, first)
+            at_min = np.where(d2 == np.repeat(seg_min, deg), pos, np.iinfo(np.int64).max)
+            best_pos = np.minimum.reduceat(at_min, first)
+            better = seg_min < cur_d2[act]
+            moved = act[better]
+            cur[moved] = self._indices[best_pos[better]]
+            cur_d2[moved] = seg_min[better]
+            act = moved
+        return cur, cur_d2, evals
+
+    def query(self, queries_rad: FloatArray) -> NearestResult:
+        """``q_a`` for queries (N, 3): the nearest boundary vertex (index, distance)."""
+        q = np.atleast_2d(np.asarray(queries_rad, dtype=np.float64))
         n = q.shape[0]
+        pts = self.points_rad
         best_idx = np.zeros(n, dtype=np.int_)
         best_d2 = np.full(n, np.inf)
-        if self._starts.size:
-            # q_init per patch (Algorithm 1, line 5): the nearest of a few seed vertices.
-            n_p = self._starts.size
-            sd2 = np.sum((self.points_rad[self._seed_vertex][None] - q[:, None, :]) ** 2, axis=2)
-            cur = np.empty((n, n_p), dtype=np.int_)
-            for pid in range(n_p):
-                cols = np.flatnonzero(self._seed_patch == pid)
-                cur[:, pid] = self._seed_vertex[cols[np.argmin(sd2[:, cols], axis=1)]]
-            cur_d2 = np.sum((self.points_rad[cur] - q[:, None, :]) ** 2, axis=2)
-            active = np.ones(cur.shape, dtype=bool)
-            for _ in range(max_steps):
-                rows, cols = np.nonzero(active)
+        evals = 0
+        n_groups = self.n_patches
+        if n_groups:
+            # q_init (line 5): the nearest of each group's seeds; the seeds' distances, less
+            # the group's covering radius, bound every member's distance from below
+            seeds = self._group_seeds  # (G, S)
+            sd2 = np.sum((pts[seeds][None] - q[:, None, None, :]) ** 2, axis=3)  # (N, G, S)
+            evals += int(sd2.size)
+            j = np.argmin(sd2, axis=2)
+            # a member of seed s's cell is at least |q - s| - r_s away
+            bound = np.min(np.maximum(np.sqrt(sd2) - self._radius[None], 0.0), axis=2)
+            order = np.argsort(bound, axis=1, kind="stable")
+            rows_all = np.arange(n)
+            for rank in range(n_groups):
+                g = order[:, rank]
+                lb = bound[rows_all, g]
+                rows = np.flatnonzero(lb * lb < best_d2)
                 if rows.size == 0:
                     break
-                nbr = self._neighbours[cur[rows, cols]]  # (A, W)
-                d2 = np.sum((self.points_rad[nbr] - q[rows, None, :]) ** 2, axis=2)
-                j = np.argmin(d2, axis=1)
-                dmin = d2[np.arange(rows.size), j]
-                better = dmin < cur_d2[rows, cols]
-                cur[rows[better], cols[better]] = nbr[better, j[better]]
-                cur_d2[rows[better], cols[better]] = dmin[better]
-                active[rows[~better], cols[~better]] = False
-            k = np.argmin(cur_d2, axis=1)
-            best_idx = cur[np.arange(n), k]
-            best_d2 = cur_d2[np.arange(n), k]
+                start = seeds[g[rows], j[rows, g[rows]]]
+                v, d2, e = self._descend(q[rows], start)
+                evals += e
+                take = d2 < best_d2[rows]
+                best_idx[rows[take]] = v[take]
+                best_d2[rows[take]] = d2[take]
         if self._remainder.size:
-            rem = nearest_brute(self.points_rad[self._remainder], q)
+            rem = nearest_brute(pts[self._remainder], q)
+            evals += self._remainder.size * n
             take = rem.distance_rad**2 < best_d2
             best_idx = np.where(take, self._remainder[rem.index], best_idx)
             best_d2 = np.where(take, rem.distance_rad**2, best_d2)
+        self.last_distance_evaluations = evals
         return NearestResult(best_idx, np.sqrt(best_d2))
 
 

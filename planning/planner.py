@@ -168,11 +168,15 @@ def _segment_samples(a: FloatArray, b: FloatArray, step: float) -> tuple[FloatAr
 
 
 def _delaunay_edges(tri: Delaunay) -> IntArray:
-    s = tri.simplices
-    pairs = [s[:, [i, j]] for i in range(s.shape[1]) for j in range(i + 1, s.shape[1])]
-    e = np.concatenate(pairs)
-    e.sort(axis=1)
-    return np.unique(e, axis=0)
+    """Unique undirected edges (E, 2), ``i < j``, sorted, from the triangulation's vertex
+    neighbour lists (one 1-D integer sort instead of a row-wise unique over all simplex
+    edges)."""
+    indptr, indices = tri.vertex_neighbor_vertices
+    n = indptr.size - 1
+    i = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+    j = indices.astype(np.int64)
+    key = np.sort(i[i < j] * n + j[i < j])
+    return np.column_stack([key // n, key % n]).astype(np.int_)
 
 
 def _adjacency(n_nodes: int, edges: IntArray, costs: FloatArray) -> csr_matrix:

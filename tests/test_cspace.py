@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning import cspace
 from planning.evaluation import sample_valid_tips
@@ -14,6 +16,12 @@ from planning.scene import AnalyticScene, Ellipsoid
 @pytest.fixture(scope="module")
 def mapped(kin: SaroaKinematics, scene: AnalyticScene) -> cspace.BoundaryMesh:
     return cspace.map_boundary(scene, kin, 3000)
+
+
+@pytest.fixture(scope="module")
+def mapped_5000(kin: SaroaKinematics, scene: AnalyticScene) -> cspace.BoundaryMesh:
+    """The planner's |V_a| = 5000 (paper Sec. "Experimental results")."""
+    return cspace.map_boundary(scene, kin, 5000)
 
 
 def _free_queries(kin: SaroaKinematics, scene: AnalyticScene, n: int) -> np.ndarray:
@@ -113,7 +121,7 @@ def test_analytic_and_discrete_curvature_agree_in_sign(
     mapped: cspace.BoundaryMesh, kin: SaroaKinematics, scene: AnalyticScene
 ) -> None:
     k, h = cspace.implicit_curvature(scene, kin, mapped)
-    kd, hd = cspace.discrete_curvature(mapped, cspace.free_side_normals(kin, mapped))
+    kd, hd = cspace.discrete_curvature(mapped, cspace.free_side_normals(kin, mapped, scene))
     ok = np.isfinite(kd) & np.isfinite(hd) & (np.abs(h) > 0.2) & (np.abs(k) > 0.2)
     assert ok.sum() > 200
     assert np.mean(np.sign(h[ok]) == np.sign(hd[ok])) > 0.95
@@ -142,7 +150,7 @@ def test_kdtree_is_exact(mapped: cspace.BoundaryMesh, kin, scene) -> None:
 def test_greedy_ends_in_a_local_minimum_of_its_patch(mapped, kin, scene) -> None:
     k, h = cspace.implicit_curvature(scene, kin, mapped)
     seg = cspace.segment_patches(mapped, k, h)
-    greedy = cspace.GreedyNearest(mapped.q_rad, seg.patch, mapped.edges, seeds=1)
+    greedy = cspace.GreedyNearest(mapped.q_rad, seg.patch, mapped.edges, seeds=1, graph="surface")
     q = _free_queries(kin, scene, 200)
     res = greedy.query(q)
     brute = cspace.nearest_brute(mapped.q_rad, q)
@@ -156,25 +164,85 @@ def test_greedy_ends_in_a_local_minimum_of_its_patch(mapped, kin, scene) -> None
         assert np.all(np.linalg.norm(mapped.q_rad[nb] - qi, axis=1) >= di - 1e-12)
 
 
-def test_greedy_is_exact_on_globally_convex_patches(mapped, kin, scene) -> None:
-    """Algorithm 1 on patches that pass the supporting-plane test equals brute force."""
+def test_surface_mesh_descent_misses_even_on_convex_patches(mapped, kin, scene) -> None:
+    """Why the surface-mesh reading of Algorithm 1 cannot be exact: with the true normals the
+    supporting-plane refinement accepts the patches as convex, yet descent along the mesh's
+    own edges still stops early (at patch edges, and within a mesh spacing of the surface).
+    On the same patches, descent on each patch's Delaunay graph is exact."""
     k, h = cspace.implicit_curvature(scene, kin, mapped)
     seg = cspace.segment_patches(mapped, k, h)
     e = mapped.edges
     edge_len = float(
         np.median(np.linalg.norm(mapped.q_rad[e[:, 0]] - mapped.q_rad[e[:, 1]], axis=1))
     )
-    normals = cspace.free_side_normals(kin, mapped)
+    normals = cspace.free_side_normals(kin, mapped, scene)
     convex = cspace.refine_convex_patches(mapped, seg, normals, eps_rad=0.1 * edge_len)
-    greedy = cspace.GreedyNearest(mapped.q_rad, convex.patch, mapped.edges, seeds=8)
+    # the refinement is not an exhaustive search in disguise any more
+    assert np.mean(convex.patch >= 0) > 0.5
     q = _free_queries(kin, scene, 400)
-    res = greedy.query(q)
     brute = cspace.nearest_brute(mapped.q_rad, q)
-    assert np.mean(np.isclose(res.distance_rad, brute.distance_rad)) >= 0.99
-    assert np.max(res.distance_rad - brute.distance_rad) < np.radians(0.5)
+    surface = cspace.GreedyNearest(mapped.q_rad, convex.patch, e, seeds=8, graph="surface")
+    res = surface.query(q)
+    assert np.mean(np.isclose(res.distance_rad, brute.distance_rad)) < 0.95
+    delaunay = cspace.GreedyNearest(mapped.q_rad, convex.patch, e, seeds=8, graph="delaunay")
+    assert np.allclose(delaunay.query(q).distance_rad, brute.distance_rad, rtol=0, atol=1e-12)
 
 
 def test_sigma_q_is_near_the_papers_value(mapped, kin, scene) -> None:
     """The paper calibrates sigma_q = 0.842 deg from sigma_x = 5 mm on its arm."""
     sigma = np.degrees(cspace.sigma_q_from_sigma_x(scene, kin, mapped, 5.0))
     assert 0.5 < sigma < 1.5
+
+
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    c = np.sum(u * v, axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def test_free_side_normals_follow_the_implicit_gradient(mapped, kin, scene) -> None:
+    """Issue 11 §5: the ray's image was used as the normal, a median 50 deg off grad Phi."""
+    g, _ = cspace.implicit_in_joint_space(scene, kin, mapped)
+    from_mesh = cspace.free_side_normals(kin, mapped)
+    ang = _angle_deg(from_mesh, g)
+    assert np.all(np.isfinite(ang))
+    assert np.median(ang) < 3.0 and np.percentile(ang, 90) < 10.0
+    exact = cspace.free_side_normals(kin, mapped, scene)
+    assert np.allclose(np.linalg.norm(exact, axis=1), 1.0)
+    assert np.max(_angle_deg(exact, g)) < 1e-4  # arccos resolution near 1
+
+
+def test_algorithm1_is_exact_on_10000_free_queries(mapped_5000, kin, scene) -> None:
+    """Issue 11 §5: greedy descent per patch, min over patches, equals brute force on
+    >= 99.9 % of 10 000 random free queries (it was 84.9 % / 81.4 %, worst 13.7 / 8.0 deg)."""
+    mesh = mapped_5000
+    k, h = cspace.implicit_curvature(scene, kin, mesh)
+    seg = cspace.segment_patches(mesh, k, h)
+    greedy = cspace.GreedyNearest(mesh.q_rad, seg.patch, mesh.edges, seeds=8)
+    q = _free_queries(kin, scene, 10_000)
+    res = greedy.query(q)
+    brute = cspace.nearest_brute(mesh.q_rad, q)
+    exact = np.isclose(res.distance_rad, brute.distance_rad, rtol=0.0, atol=1e-12)
+    assert np.mean(exact) >= 0.999, (
+        np.mean(exact),
+        np.degrees(np.max(res.distance_rad - brute.distance_rad)),
+    )
+    assert np.all(res.distance_rad >= brute.distance_rad - 1e-12)
+    # it is a search, not a scan: far fewer distances than the brute force's M per query
+    assert greedy.last_distance_evaluations < 0.2 * mesh.q_rad.shape[0] * q.shape[0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(5, 400), st.integers(1, 4))
+def test_greedy_descent_on_delaunay_graphs_is_exact_for_any_points(
+    seed: int, n: int, groups: int
+) -> None:
+    """The Voronoi argument behind it: from any vertex that is not the nearest, some
+    Delaunay neighbour is closer to the query, so descent cannot stop early."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 3)) * rng.uniform(0.1, 3.0, size=3)
+    patch = rng.integers(-1, groups, size=n)
+    greedy = cspace.GreedyNearest(pts, patch, np.zeros((0, 2), dtype=int), seeds=2)
+    q = rng.normal(size=(300, 3)) * 2.0
+    res = greedy.query(q)
+    brute = cspace.nearest_brute(pts, q)
+    assert np.allclose(res.distance_rad, brute.distance_rad, rtol=0.0, atol=1e-12)
