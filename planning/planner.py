@@ -25,6 +25,7 @@ OMPL's ``clear()`` / ``clearQuery()``.
 from __future__ import annotations
 
 import enum
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -213,53 +214,59 @@ def _search_from(
 def shortcut_path(
     nodes: FloatArray,
     edge_cost: Callable[[FloatArray, FloatArray], FloatArray],
-    edges_valid: Callable[[FloatArray, FloatArray], NDArray[np.bool_]],
+    segments_valid: Callable[[FloatArray, FloatArray, int], NDArray[np.bool_]],
     piece: float,
-    batch: int = 4,
 ) -> FloatArray:
     """Greedy shortcutting of a node path (K, d) that never raises its cost.
 
     From each kept node, the farthest later node whose straight segment is valid and whose
     cost (the edge cost summed over pieces of length ``<= piece``) does not exceed the
     path's cost between them becomes the next node. The cost is the planner's own (paper
-    Eq. edge or Eq. cost_x), so the result is a better solution of the same problem. Costs
-    are cheap and come first, for all candidates at once; the dense validity checks run
-    only on the candidates that pass, farthest first, ``batch`` at a time, and stop at the
-    first valid one.
-    """
-    if nodes.shape[0] <= 2:
-        return nodes
-    seg_cost = edge_cost(nodes[:-1], nodes[1:])
-    cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
+    Eq. edge or Eq. cost_x), so the result is a better solution of the same problem.
 
-    out = [0]
-    i = 0
-    last = nodes.shape[0] - 1
-    while i < last:
-        nxt = i + 1
-        cands = np.arange(last, i + 1, -1)
-        if cands.size:
-            # every candidate's straight cost in one batch: pieces of length <= piece
-            ends = nodes[cands]
-            n = np.maximum(np.ceil(np.linalg.norm(ends - nodes[i], axis=1) / piece), 1).astype(int)
-            owner = np.repeat(np.arange(cands.size), n)
-            first = np.concatenate([[0], np.cumsum(n)[:-1]])
-            k = np.arange(owner.size) - first[owner]
-            t0 = (k / n[owner])[:, None]
-            t1 = ((k + 1) / n[owner])[:, None]
-            d = ends[owner] - nodes[i]
-            costs = np.add.reduceat(edge_cost(nodes[i] + t0 * d, nodes[i] + t1 * d), first)
-            better = cands[costs <= cum[cands] - cum[i]]
-            for s in range(0, better.size, batch):
-                chunk = better[s : s + batch]
-                start = np.broadcast_to(nodes[i], (chunk.size, nodes.shape[1]))
-                ok = edges_valid(start, nodes[chunk])
-                if ok.any():
-                    nxt = int(chunk[int(np.argmax(ok))])
-                    break
-        out.append(nxt)
-        i = nxt
-    return nodes[out]
+    All candidate pairs are costed in one batch, then ``segments_valid(a, b, coarse)``
+    screens the cost-passing ones at ``coarse`` times the check spacing (one batch: a
+    segment with an invalid point is invalid), the greedy choice runs on those tables, and
+    only the chosen segments get the full dense check (``coarse = 1``); one that fails it is
+    struck out and the choice made again. The result is the sequential greedy's.
+    """
+    k_nodes = nodes.shape[0]
+    if k_nodes <= 2:
+        return nodes
+    i_idx, j_idx = np.triu_indices(k_nodes, 1)  # every pair i < j, incl. the path's own edges
+    a, b = nodes[i_idx], nodes[j_idx]
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / piece), 1).astype(int)
+    owner = np.repeat(np.arange(i_idx.size), n)
+    first = np.concatenate([[0], np.cumsum(n)[:-1]])
+    k = np.arange(owner.size) - first[owner]
+    t0 = (k / n[owner])[:, None]
+    t1 = ((k + 1) / n[owner])[:, None]
+    d = (b - a)[owner]
+    pair_cost = np.add.reduceat(edge_cost(a[owner] + t0 * d, a[owner] + t1 * d), first)
+    own = j_idx == i_idx + 1
+    seg_cost = edge_cost(nodes[:-1], nodes[1:])  # the path's cost, as the search summed it
+    cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
+    good = np.zeros((k_nodes, k_nodes), dtype=bool)
+    cand = np.flatnonzero(~own & (pair_cost <= cum[j_idx] - cum[i_idx]))
+    if cand.size:
+        screened = segments_valid(a[cand], b[cand], 4)
+        good[i_idx[cand[screened]], j_idx[cand[screened]]] = True
+    checked = np.zeros_like(good)
+    while True:
+        out = [0]
+        i = 0
+        while i < k_nodes - 1:
+            later = np.flatnonzero(good[i])
+            i = int(later[-1]) if later.size else i + 1
+            out.append(i)
+        chosen = [(p, q) for p, q in itertools.pairwise(out) if q > p + 1 and not checked[p, q]]
+        if not chosen:
+            return nodes[out]
+        ci = np.array([c[0] for c in chosen])
+        cj = np.array([c[1] for c in chosen])
+        ok = segments_valid(nodes[ci], nodes[cj], 1)
+        checked[ci, cj] = True
+        good[ci[~ok], cj[~ok]] = False
 
 
 def _reason(code: int, frac: float) -> str:
@@ -314,6 +321,14 @@ class _RoadmapPlanner:
 
     def _edges_valid(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
         pts, owner = _segment_samples(a, b, self.edge_step)
+        bad = self.valid(pts) != 0
+        out = np.ones(a.shape[0], dtype=bool)
+        out[np.unique(owner[bad])] = False
+        return out
+
+    def _segments_valid(self, a: FloatArray, b: FloatArray, coarse: int = 1) -> NDArray[np.bool_]:
+        """Segments a -> b (E, 3) checked every ``coarse`` edge steps (1: the full check)."""
+        pts, owner = _segment_samples(a, b, self.edge_step * coarse)
         bad = self.valid(pts) != 0
         out = np.ones(a.shape[0], dtype=bool)
         out[np.unique(owner[bad])] = False
@@ -382,8 +397,8 @@ class _RoadmapPlanner:
         rm = self.roadmap
         n = rm.nodes.shape[0]
         k = min(self.params.connect_k, n)
-        s_nn = np.atleast_1d(np.asarray(rm.tree.query(start, k=k)[1], dtype=np.int_))
-        t_nn = np.atleast_1d(np.asarray(rm.tree.query(goal, k=k)[1], dtype=np.int_))
+        nn = np.asarray(rm.tree.query(np.stack([start, goal]), k=k)[1], dtype=np.int_)
+        s_nn, t_nn = nn.reshape(2, -1)[0], nn.reshape(2, -1)[1]
         a = np.vstack([np.broadcast_to(start, (k, 3)), np.broadcast_to(goal, (k, 3)), start])
         b = np.vstack([rm.nodes[s_nn], rm.nodes[t_nn], goal])
         cost = self.edge_cost(a, b)
@@ -441,7 +456,7 @@ class _RoadmapPlanner:
             cost_total = float(total[j])
             break
         if self.params.shortcut:
-            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, rm.piece)
+            poly = shortcut_path(poly, self.edge_cost, self._segments_valid, rm.piece)
         return poly, cost_total, ""
 
 

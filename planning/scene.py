@@ -326,15 +326,30 @@ class Ellipsoid:
     ) -> tuple[float, int] | None:
         """``None`` if every segment keeps ``limit_mm``; else the exact minimum and where.
 
-        Only segments whose lower bound is below the limit are solved exactly.
+        Cheapest bound first: the circumscribed sphere's closed-form distance bounds every
+        segment from below; only those below the limit get the ellipsoidal-radius bound
+        (:meth:`segment_distance_bounds_mm`), and only those still below it are solved
+        exactly.
         """
         a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
         if self.is_sphere:
             d = self.segment_distance_mm(a, b)
             i = int(np.argmin(d))
             return (float(d[i]), i) if d[i] < limit_mm else None
-        lower, _ = self.segment_distance_bounds_mm(a, b)
-        cand = np.flatnonzero(lower < limit_mm)
+        ab = b - a
+        t = np.clip(
+            np.einsum("ni,ni->n", self.center_mm - a, ab)
+            / np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300),
+            0.0,
+            1.0,
+        )
+        gap = a + t[:, None] * ab - self.center_mm
+        near = np.sqrt(np.einsum("ni,ni->n", gap, gap)) - self.radii_mm.max()
+        cand = np.flatnonzero(near < limit_mm)
+        if cand.size == 0:
+            return None
+        lower, _ = self.segment_distance_bounds_mm(a[cand], b[cand])
+        cand = cand[lower < limit_mm]
         if cand.size == 0:
             return None
         d = self.segment_distance_mm(a[cand], b[cand])
@@ -502,18 +517,45 @@ class AnalyticScene(RayCastScene):
         """Primitives whose inside is forbidden."""
         return tuple(p for p in self.primitives if p.forbidden == "inside")
 
+    @cached_property
+    def _ray_tables(self) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Per primitive: ``1 / radii`` (P, 3), the port in scaled coordinates (P, 3) and
+        whether its outside is forbidden (P,): :meth:`Ellipsoid.ray_hit_mm` for all at once."""
+        inv = np.stack([1.0 / p.radii_mm for p in self.primitives])
+        o = np.stack([(self.port_mm - p.center_mm) / p.radii_mm for p in self.primitives])
+        outside = np.array([p.forbidden == "outside" for p in self.primitives])
+        return inv, o, outside
+
     def _hits(self, directions: FloatArray) -> FloatArray:
+        """Distance along unit rays (N, 3) from the port to each primitive, (N, P), mm.
+
+        The same quadratic as :meth:`Ellipsoid.ray_hit_mm`, for all primitives in one pass.
+        """
         d = np.atleast_2d(directions)
-        return np.stack([p.ray_hit_mm(self.port_mm, d) for p in self.primitives], axis=1)
+        inv, o, outside = self._ray_tables
+        ds = d[:, None, :] * inv[None]  # (N, P, 3)
+        a = np.einsum("npi,npi->np", ds, ds)
+        b = 2.0 * np.einsum("npi,pi->np", ds, o)
+        c = np.einsum("pi,pi->p", o, o) - 1.0
+        disc = b * b - 4.0 * a * c
+        hit = disc >= 0.0
+        sq = np.sqrt(np.where(hit, disc, 0.0))
+        t_far = (-b + sq) / (2.0 * a)
+        t_near = (-b - sq) / (2.0 * a)
+        exit_hit = np.where(hit & (t_far > 0.0), t_far, 0.0)
+        entry = np.where(t_near > 0.0, t_near, np.where(t_far > 0.0, 0.0, np.inf))
+        entry = np.where(hit, entry, np.inf)
+        return np.asarray(np.where(outside[None], exit_hit, entry))
 
     def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
         """Exact star-shaped test for tip and shaft: depth < r(direction) - margin, (N,)."""
         v = np.atleast_2d(tip_mm_patient) - self.port_mm
-        depth = np.linalg.norm(v, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            e = v / depth[:, None]
-        r = self.radial_distance_mm(np.nan_to_num(e))
-        return np.asarray((v[:, 2] < 0.0) & (depth < r - margin_mm))
+        depth = np.sqrt(np.einsum("ni,ni->n", v, v))
+        below = v[:, 2] < 0.0
+        # rays through the port itself (depth 0) are not below it: any unit vector will do
+        e = v / np.where(below, depth, 1.0)[:, None]
+        r = np.min(self._hits(e), axis=1)
+        return np.asarray(below & (depth < r - margin_mm))
 
     def forbidden_value(self, x_mm: FloatArray) -> FloatArray:
         """Negative inside any forbidden region (min over primitives), (N,)."""

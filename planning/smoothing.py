@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.interpolate import CubicSpline
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -136,9 +137,8 @@ class BSpline:
 
     def coefficients(self) -> FloatArray:
         """Polynomial coefficients per span (S, 4, d): ``q(u) = sum_k c[j, k] (u - j)^k``."""
-        p = self.padded
-        window = np.stack([p[j : j + 4] for j in range(self.n_spans)])  # (S, 4, d)
-        return np.asarray(np.einsum("rk,srd->skd", _BASIS, window))
+        window = np.lib.stride_tricks.sliding_window_view(self.padded, 4, axis=0)  # (S, d, 4)
+        return np.asarray(np.einsum("rk,sdr->skd", _BASIS, window))
 
     def evaluate(self, u: FloatArray, order: int = 0) -> FloatArray:
         """The curve or its ``order``-th derivative (0-3) at parameters ``u`` (N,) -> (N, d)."""
@@ -216,3 +216,18 @@ def smooth_knot_path(
         d = np.linalg.norm(samples[bad][:, None, :] - k[None, 1:-1, :], axis=2)
         budget[1 + np.unique(np.argmin(d, axis=1))] *= 0.5
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+def paper_cubic_spline(knots: FloatArray, step: float) -> FloatArray:
+    """The paper's smoothing, kept as the benchmarks' reference: the natural cubic spline
+    through the knots (K, d) over their chord length, sampled so that consecutive samples
+    are at most about ``step`` apart (inf-norm); (M, d). No check, no repair."""
+    k = dedupe_knots(knots)
+    if k.shape[0] < 3:
+        n = max(int(np.ceil(np.max(np.abs(k[-1] - k[0])) / step)), 1) if k.shape[0] > 1 else 0
+        return np.asarray(k[0] + np.linspace(0.0, 1.0, n + 1)[:, None] * (k[-1] - k[0]))
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(k, axis=0), axis=1))])
+    spline = CubicSpline(s, k, bc_type="natural")
+    span = float(np.sum(np.max(np.abs(np.diff(k, axis=0)), axis=1)))
+    n = max(int(np.ceil(span / step)) * 2, 16)
+    return np.asarray(spline(np.linspace(0.0, s[-1], n + 1)))

@@ -239,7 +239,7 @@ def test_clearance_below_agrees_with_the_exact_minimum(name: str, seed: int, lim
     tips = start + walk
     tips[:, 2] = np.minimum(tips[:, 2], s.port_mm[2] - 5.0)
     exact = s.min_clearance_mm(tips)
-    name_min, (d_min, i_min) = min(exact.items(), key=lambda kv: kv[1][0])
+    name_min, (d_min, _) = min(exact.items(), key=lambda kv: kv[1][0])
     got = s.clearance_below_mm(tips, limit)
     if d_min >= limit:
         assert got is None
@@ -247,3 +247,15 @@ def test_clearance_below_agrees_with_the_exact_minimum(name: str, seed: int, lim
         assert got is not None
         assert got[0] == name_min and np.isclose(got[1], d_min, atol=1e-9)
         assert exact[got[0]][0] == pytest.approx(got[1], abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["bladder", "cholecystectomy"])
+def test_batched_ray_hits_equal_each_primitives_own(name: str) -> None:
+    s = load_builtin_scene(name)
+    rng = np.random.default_rng(3)
+    e = rng.normal(size=(500, 3))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    one_by_one = np.stack([p.ray_hit_mm(s.port_mm, e) for p in s.primitives], axis=1)
+    assert np.array_equal(np.isinf(s._hits(e)), np.isinf(one_by_one))
+    fin = np.isfinite(one_by_one)
+    assert np.allclose(s._hits(e)[fin], one_by_one[fin], rtol=1e-12, atol=1e-9)
