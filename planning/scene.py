@@ -12,7 +12,8 @@ port and the tip, this one test covers tip and shaft exactly (FIELD-NOTES).
 
 A scene is built from analytic ellipsoids (a sphere is an ellipsoid with equal radii). Each
 primitive says which side is forbidden: the cavity wall forbids its outside, an organ its
-inside. Mesh scenes (``planning.scene_mesh``) provide the same interface by ray casting.
+inside. Mesh scenes (``planning.mesh``) provide the same interface by ray casting;
+``planning.mesh.load_scene`` loads any scene (this module imports no mesh code).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
-from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -675,43 +675,3 @@ def load_builtin_scene(name: str) -> AnalyticScene:
     if name not in data:
         raise SceneError(f"unknown scene {name!r}; known: {', '.join(sorted(data))}")
     return AnalyticScene(SceneSpec.model_validate({"name": name, **data[name]}))
-
-
-MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
-
-
-def load_scene(name_or_path: str) -> Scene:
-    """A built-in scene name, an analytic scene TOML, a mesh manifest TOML or a mesh file.
-
-    A TOML with ``[[surfaces]]`` tables is a mesh manifest (``planning.scene_mesh``); one
-    with ``[[primitives]]`` is analytic. Raises :class:`SceneError` naming the input.
-    """
-    if name_or_path in BUILTIN_SCENES:
-        return load_builtin_scene(name_or_path)
-    path = Path(name_or_path)
-    if not path.exists():
-        raise SceneError(
-            f"unknown scene {name_or_path!r}: not one of {', '.join(BUILTIN_SCENES)} "
-            "and no such file"
-        )
-    suffix = path.suffix.lower()
-    if suffix in MESH_SUFFIXES:
-        from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
-
-        loaded: Scene = scene_mesh.load_mesh_scene(path)
-        return loaded
-    if suffix == ".toml":
-        try:
-            data = tomllib.loads(path.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise SceneError(f"scene file {path}: not valid TOML ({exc})") from exc
-        if "surfaces" in data:
-            from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
-
-            mesh_scene: Scene = scene_mesh.load_mesh_scene(path)
-            return mesh_scene
-        try:
-            return AnalyticScene(SceneSpec.model_validate({"name": path.stem, **data}))
-        except ValueError as exc:
-            raise SceneError(f"scene file {path}: {exc}") from exc
-    raise SceneError(f"scene file {path}: expected .toml, .stl, .ply, .obj or .off")

@@ -15,10 +15,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planning.kinematics import SaroaKinematics
+from planning.mesh import load_scene
 from planning.metrics import path_metrics
 from planning.planner import Planner, PlannerParams, PlanResult, make_planner
 from planning.robot import RobotDescription, load_robot
-from planning.scene import Scene, SceneError, load_scene
+from planning.scene import Scene, SceneError
 
 FloatArray = NDArray[np.float64]
 

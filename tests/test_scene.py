@@ -7,13 +7,13 @@ import pytest
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
+from planning.mesh import load_scene
 from planning.scene import (
     AnalyticScene,
     Ellipsoid,
     SceneError,
     direction,
     load_builtin_scene,
-    load_scene,
 )
 
 
@@ -259,3 +259,16 @@ def test_batched_ray_hits_equal_each_primitives_own(name: str) -> None:
     assert np.array_equal(np.isinf(s._hits(e)), np.isinf(one_by_one))
     fin = np.isfinite(one_by_one)
     assert np.allclose(s._hits(e)[fin], one_by_one[fin], rtol=1e-12, atol=1e-9)
+
+
+def test_the_analytic_scene_module_imports_no_mesh_code() -> None:
+    """The import circle scene <-> scene_mesh is broken: planning.scene stands alone."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, planning.scene; "
+        "bad = [m for m in sys.modules if m.startswith('planning.mesh') or m == 'trimesh']; "
+        "sys.exit(1 if bad else 0)"
+    )
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

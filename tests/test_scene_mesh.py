@@ -23,7 +23,6 @@ from planning.scene import (
     Scene,
     SceneError,
     load_builtin_scene,
-    load_scene,
 )
 from planning.scene_mesh import (
     MeshScene,
@@ -31,6 +30,7 @@ from planning.scene_mesh import (
     SurfaceMesh,
     analytic_to_meshes,
     load_mesh_scene,
+    load_scene,
     mesh_scene_from_analytic,
     write_scene_meshes,
 )
