@@ -7,14 +7,17 @@ Joint space (paper Sec. "Joint Space Path Planning", "Proposed edge cost functio
 * edge cost (Eq. edge) at the midpoint ``qbar``:
   ``c = sqrt(dq^T G(qbar) dq) [1 + sigma_q / ||qbar - q_a(qbar)||]``;
 * ``|V_q|`` valid samples joined by their 3-D Delaunay graph; every edge is checked densely
-  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); a cubic
-  spline through the node sequence, checked densely and
-  repaired by densifying the knots along the (valid) polyline where it cuts a corner.
+  (FIELD-NOTES: about 6 % cut through an organ); Dijkstra (scipy.sparse.csgraph); the
+  cost-preserving shortcut of the node path; then, instead of the paper's cubic spline
+  through the nodes (which overshoots between few, unevenly spaced knots), a C2 cubic
+  B-spline on corner-densified knots that rounds only the corners, within
+  ``smoothing_deviation_rad`` of the validated knot path (``planning.smoothing``), checked
+  densely.
   The exact endpoints join the roadmap through their ``connect_k`` nearest nodes (the
   vertices of a Delaunay insertion's star are among them in practice), each edge checked.
 
 Position space (Eq. cost_x): samples in the free, reachable cavity, 3-D Delaunay, cost
-``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, cubic spline in x, then ``K^-1``
+``||dx|| (1 + sigma_x / ||xbar - x_a(xbar)||)``, Dijkstra, the same smoothing in x, then ``K^-1``
 along the path. Build (expensive, cacheable per scene) and query (cheap) are separate, as in
 OMPL's ``clear()`` / ``clearQuery()``.
 """
@@ -22,25 +25,27 @@ OMPL's ``clear()`` / ``clearQuery()``.
 from __future__ import annotations
 
 import enum
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.interpolate import CubicSpline
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import Delaunay, cKDTree
 
 from planning import cspace
 from planning.kinematics import IK_REASONS, IKStatus, SaroaKinematics
 from planning.scene import Scene
+from planning.smoothing import smooth_knot_path
 from planning.validity import (
     INVALID_REASONS,
     Invalid,
     config_codes,
     tip_codes,
+    tip_codes_and_ik,
 )
 
 FloatArray = NDArray[np.float64]
@@ -77,9 +82,24 @@ class PlannerParams(BaseModel):
     )
     edge_step_rad: float = Field(np.radians(0.5), gt=0, description="edge check resolution")
     edge_step_mm: float = Field(2.0, gt=0, description="position-space edge check step")
-    path_step_rad: float = Field(np.radians(0.25), gt=0, description="spline check step")
+    path_step_rad: float = Field(np.radians(0.25), gt=0, description="smooth path check step")
     connect_k: int = Field(12, ge=1, le=64, description="nearest nodes tried per endpoint")
-    repair_passes: int = Field(8, ge=0, le=20)
+    smoothing_deviation_rad: float = Field(
+        np.radians(1.0),
+        ge=0,
+        description="corner budget of the joint path's smoothing: it stays this close to the "
+        "validated knot path (issue 11 §2 asks for <= 2 deg)",
+    )
+    smoothing_deviation_mm: float = Field(
+        4.0, ge=0, description="the same for the position-space baseline's tip path"
+    )
+    repair_passes: int = Field(
+        8,
+        ge=0,
+        le=20,
+        description="times a corner's budget may be halved where the smooth path fails the "
+        "dense check",
+    )
     shortcut: bool = Field(
         True,
         description="replace runs of Dijkstra nodes by a straight valid edge when that does "
@@ -96,8 +116,10 @@ class PlanResult:
     """A plan: status, reason and (on success) the dense path.
 
     ``q_rad`` (M, 5) all five joints, ``tip_mm`` (M, 3) and ``wrist_mm`` (M, 3) in the
-    patient frame, ``nodes_q_rad`` (K, 3) the Dijkstra nodes with the exact endpoints,
-    ``knots_q_rad`` (J, 3) the spline knots after repair.
+    patient frame, ``nodes_q_rad`` (K, 3) the knot path (shortcut Dijkstra nodes with the
+    exact endpoints), ``knots_q_rad`` (J, 3) the smooth path's B-spline control polygon
+    (:class:`planning.smoothing.BSpline`; the knots plus two points per leg at each corner),
+    ``repairs`` how many times a corner's budget was halved.
     """
 
     status: PlanStatus
@@ -119,13 +141,20 @@ class PlanResult:
 
 @dataclass(frozen=True)
 class Roadmap:
-    """A built roadmap: ``nodes`` (n, d), undirected ``edges`` (E, 2) with ``costs`` (E,)."""
+    """A built roadmap: ``nodes`` (n, d), undirected ``edges`` (E, 2) with ``costs`` (E,).
+
+    ``adjacency`` is the symmetric cost graph in CSR form, built once: a query appends one
+    row for its start (:func:`_search_from`) instead of rebuilding the graph.
+    ``piece`` is the median edge length (the shortcut's cost quadrature step).
+    """
 
     nodes: FloatArray
     edges: IntArray
     costs: FloatArray
     tree: cKDTree
     stats: dict[str, float]
+    adjacency: csr_matrix
+    piece: float
 
 
 def _segment_samples(a: FloatArray, b: FloatArray, step: float) -> tuple[FloatArray, IntArray]:
@@ -140,17 +169,20 @@ def _segment_samples(a: FloatArray, b: FloatArray, step: float) -> tuple[FloatAr
 
 
 def _delaunay_edges(tri: Delaunay) -> IntArray:
-    s = tri.simplices
-    pairs = [s[:, [i, j]] for i in range(s.shape[1]) for j in range(i + 1, s.shape[1])]
-    e = np.concatenate(pairs)
-    e.sort(axis=1)
-    return np.unique(e, axis=0)
+    """Unique undirected edges (E, 2), ``i < j``, sorted, from the triangulation's vertex
+    neighbour lists (one 1-D integer sort instead of a row-wise unique over all simplex
+    edges)."""
+    indptr, indices = tri.vertex_neighbor_vertices
+    n = indptr.size - 1
+    i = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+    j = indices.astype(np.int64)
+    key = np.sort(i[i < j] * n + j[i < j])
+    return np.column_stack([key // n, key % n]).astype(np.int_)
 
 
-def _graph_path(
-    n_nodes: int, edges: IntArray, costs: FloatArray, src: int, dst: int
-) -> tuple[list[int], float]:
-    g = coo_matrix(
+def _adjacency(n_nodes: int, edges: IntArray, costs: FloatArray) -> csr_matrix:
+    """The symmetric CSR cost graph of undirected ``edges`` (E, 2) with ``costs`` (E,)."""
+    return coo_matrix(
         (
             np.concatenate([costs, costs]),
             (
@@ -160,19 +192,29 @@ def _graph_path(
         ),
         shape=(n_nodes, n_nodes),
     ).tocsr()
-    dist, pred = dijkstra(g, directed=True, indices=src, return_predecessors=True)
-    if not np.isfinite(dist[dst]):
-        return [], float("inf")
-    path = [dst]
-    while path[-1] != src:
-        path.append(int(pred[path[-1]]))
-    return path[::-1], float(dist[dst])
+
+
+def _search_from(
+    adjacency: csr_matrix, first: IntArray, first_cost: FloatArray
+) -> tuple[FloatArray, IntArray]:
+    """Dijkstra (scipy, C) from a virtual start joined to nodes ``first`` (k,) at costs
+    ``first_cost`` (k,): the cached graph plus one appended row, no rebuild. Returns
+    ``(dist (n,), predecessor (n,))``; a node reached straight from the start has
+    predecessor ``n`` (the start), unreached ones -9999."""
+    n = adjacency.shape[0]
+    order = np.argsort(first, kind="stable")
+    indptr = np.concatenate([adjacency.indptr, [adjacency.indptr[-1] + first.size]])
+    indices = np.concatenate([adjacency.indices, first[order]])
+    data = np.concatenate([adjacency.data, first_cost[order]])
+    g = csr_matrix((data, indices, indptr), shape=(n + 1, n + 1))
+    dist, pred = dijkstra(g, directed=True, indices=n, return_predecessors=True)
+    return np.asarray(dist[:n]), np.asarray(pred[:n])
 
 
 def shortcut_path(
     nodes: FloatArray,
     edge_cost: Callable[[FloatArray, FloatArray], FloatArray],
-    edges_valid: Callable[[FloatArray, FloatArray], NDArray[np.bool_]],
+    segments_valid: Callable[[FloatArray, FloatArray, int], NDArray[np.bool_]],
     piece: float,
 ) -> FloatArray:
     """Greedy shortcutting of a node path (K, d) that never raises its cost.
@@ -181,99 +223,73 @@ def shortcut_path(
     cost (the edge cost summed over pieces of length ``<= piece``) does not exceed the
     path's cost between them becomes the next node. The cost is the planner's own (paper
     Eq. edge or Eq. cost_x), so the result is a better solution of the same problem.
+
+    All candidate pairs are costed in one batch, then ``segments_valid(a, b, coarse)``
+    screens the cost-passing ones at ``coarse`` times the check spacing (one batch: a
+    segment with an invalid point is invalid), the greedy choice runs on those tables, and
+    only the chosen segments get the full dense check (``coarse = 1``); one that fails it is
+    struck out and the choice made again. The result is the sequential greedy's.
     """
-    if nodes.shape[0] <= 2:
+    k_nodes = nodes.shape[0]
+    if k_nodes <= 2:
         return nodes
-    seg_cost = edge_cost(nodes[:-1], nodes[1:])
+    i_idx, j_idx = np.triu_indices(k_nodes, 1)  # every pair i < j, incl. the path's own edges
+    a, b = nodes[i_idx], nodes[j_idx]
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / piece), 1).astype(int)
+    owner = np.repeat(np.arange(i_idx.size), n)
+    first = np.concatenate([[0], np.cumsum(n)[:-1]])
+    k = np.arange(owner.size) - first[owner]
+    t0 = (k / n[owner])[:, None]
+    t1 = ((k + 1) / n[owner])[:, None]
+    d = (b - a)[owner]
+    pair_cost = np.add.reduceat(edge_cost(a[owner] + t0 * d, a[owner] + t1 * d), first)
+    own = j_idx == i_idx + 1
+    seg_cost = edge_cost(nodes[:-1], nodes[1:])  # the path's cost, as the search summed it
     cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
-
-    out = [0]
-    i = 0
-    last = nodes.shape[0] - 1
-    while i < last:
-        nxt = i + 1
-        cands = np.arange(last, i + 1, -1)
-        start = np.broadcast_to(nodes[i], (cands.size, nodes.shape[1]))
-        cands = cands[edges_valid(start, nodes[cands])]
-        if cands.size:
-            # every candidate's straight cost in one batch: pieces of length <= piece
-            ends = nodes[cands]
-            n = np.maximum(np.ceil(np.linalg.norm(ends - nodes[i], axis=1) / piece), 1).astype(int)
-            owner = np.repeat(np.arange(cands.size), n)
-            first = np.concatenate([[0], np.cumsum(n)[:-1]])
-            k = np.arange(owner.size) - first[owner]
-            t0 = (k / n[owner])[:, None]
-            t1 = ((k + 1) / n[owner])[:, None]
-            d = ends[owner] - nodes[i]
-            costs = np.add.reduceat(edge_cost(nodes[i] + t0 * d, nodes[i] + t1 * d), first)
-            better = np.flatnonzero(costs <= cum[cands] - cum[i])
-            if better.size:
-                nxt = int(cands[better[0]])
-        out.append(nxt)
-        i = nxt
-    return nodes[out]
-
-
-def _spline(knots: FloatArray) -> tuple[CubicSpline, float]:
-    chord = np.linalg.norm(np.diff(knots, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(chord)])
-    return CubicSpline(s, knots, bc_type="natural"), float(s[-1])
-
-
-def spline_with_repair(
-    polyline: FloatArray,
-    validate: Callable[[FloatArray], IntArray],
-    step: float,
-    passes: int,
-) -> tuple[FloatArray, FloatArray, int, str]:
-    """Cubic spline through a valid polyline, densified where it breaks a constraint.
-
-    ``polyline`` (K, d): knots whose straight segments are known valid. The spline is
-    sampled at spacing ``<= step`` (in the knot space's units, inf-norm) and checked with
-    ``validate``; the knot segments around an invalid sample get their midpoint added,
-    which pulls the spline toward the polyline. Returns ``(samples (M, d), knots, passes
-    used, reason)``; ``reason`` is empty on success.
-    """
-    knots = np.asarray(polyline, dtype=np.float64)
-    # Drop duplicate knots (zero-length segments break the chord parametrisation).
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9])
-    knots = knots[keep]
-    if knots.shape[0] < 2:
-        return knots, knots, 0, "path has a single point"
-    for attempt in range(passes + 1):
-        if knots.shape[0] == 2:
-            chord = float(np.linalg.norm(knots[1] - knots[0]))
-            n = max(int(np.ceil(np.max(np.abs(knots[1] - knots[0])) / step)), 2)
-            t = np.linspace(0.0, 1.0, n + 1)
-            samples = knots[0] + t[:, None] * (knots[1] - knots[0])
-            codes = validate(samples)
-            bad = np.flatnonzero(codes)
-            if bad.size == 0:
-                return samples, knots, attempt, ""
-            del chord
-            return samples, knots, attempt, _reason(codes[bad[0]], bad[0] / n)
-        spl, total = _spline(knots)
-        span = np.max(np.abs(np.diff(knots, axis=0)), axis=1).sum()
-        n = max(int(np.ceil(span / step)) * 2, 16)
-        s = np.linspace(0.0, total, n + 1)
-        samples = spl(s)
-        codes = validate(samples)
-        bad = np.flatnonzero(codes)
-        if bad.size == 0:
-            return samples, knots, attempt, ""
-        if attempt == passes:
-            return samples, knots, attempt, _reason(codes[bad[0]], s[bad[0]] / total)
-        knot_s = spl.x
-        seg = np.unique(np.clip(np.searchsorted(knot_s, s[bad]) - 1, 0, len(knot_s) - 2))
-        segs = np.unique(np.concatenate([seg - 1, seg, seg + 1]))
-        segs = segs[(segs >= 0) & (segs < len(knot_s) - 1)]
-        mids = 0.5 * (knots[segs] + knots[segs + 1])
-        knots = np.insert(knots, segs + 1, mids, axis=0)
-    raise AssertionError("unreachable")  # pragma: no cover
+    good = np.zeros((k_nodes, k_nodes), dtype=bool)
+    cand = np.flatnonzero(~own & (pair_cost <= cum[j_idx] - cum[i_idx]))
+    if cand.size:
+        screened = segments_valid(a[cand], b[cand], 4)
+        good[i_idx[cand[screened]], j_idx[cand[screened]]] = True
+    checked = np.zeros_like(good)
+    while True:
+        out = [0]
+        i = 0
+        while i < k_nodes - 1:
+            later = np.flatnonzero(good[i])
+            i = int(later[-1]) if later.size else i + 1
+            out.append(i)
+        chosen = [(p, q) for p, q in itertools.pairwise(out) if q > p + 1 and not checked[p, q]]
+        if not chosen:
+            return nodes[out]
+        ci = np.array([c[0] for c in chosen])
+        cj = np.array([c[1] for c in chosen])
+        ok = segments_valid(nodes[ci], nodes[cj], 1)
+        checked[ci, cj] = True
+        good[ci[~ok], cj[~ok]] = False
 
 
 def _reason(code: int, frac: float) -> str:
     return f"path breaks {INVALID_REASONS[Invalid(int(code))]} at {100.0 * frac:.0f}% of its length"
+
+
+def smooth_and_check(
+    knots: FloatArray,
+    validate: Callable[[FloatArray], IntArray],
+    *,
+    step: float,
+    deviation: float,
+    passes: int,
+) -> tuple[FloatArray, FloatArray, int, str]:
+    """:func:`planning.smoothing.smooth_knot_path` with a readable reason: ``(samples (M, d),
+    control polygon (P, d), passes used, reason)``, the reason empty on success."""
+    samples, controls, used, bad = smooth_knot_path(
+        knots, validate, step=step, deviation=deviation, passes=passes
+    )
+    if bad < 0:
+        return samples, controls, used, ""
+    code = int(validate(samples[bad : bad + 1])[0])
+    return samples, controls, used, _reason(code, bad / max(samples.shape[0] - 1, 1))
 
 
 class _RoadmapPlanner:
@@ -310,6 +326,14 @@ class _RoadmapPlanner:
         out[np.unique(owner[bad])] = False
         return out
 
+    def _segments_valid(self, a: FloatArray, b: FloatArray, coarse: int = 1) -> NDArray[np.bool_]:
+        """Segments a -> b (E, 3) checked every ``coarse`` edge steps (1: the full check)."""
+        pts, owner = _segment_samples(a, b, self.edge_step * coarse)
+        bad = self.valid(pts) != 0
+        out = np.ones(a.shape[0], dtype=bool)
+        out[np.unique(owner[bad])] = False
+        return out
+
     def _sample_nodes(
         self, lo: FloatArray, hi: FloatArray, rng: np.random.Generator, batch: int
     ) -> FloatArray:
@@ -335,6 +359,7 @@ class _RoadmapPlanner:
         cut = float(np.mean(~valid))
         edges = edges[valid]
         costs = self.edge_cost(nodes[edges[:, 0]], nodes[edges[:, 1]])
+        lengths = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
         self._roadmap = Roadmap(
             nodes,
             edges,
@@ -346,6 +371,8 @@ class _RoadmapPlanner:
                 "edges_cut_fraction": cut,
                 **stats,
             },
+            _adjacency(nodes.shape[0], edges, costs),
+            float(np.median(lengths)) if lengths.size else 1.0,
         )
         return self._roadmap
 
@@ -357,42 +384,80 @@ class _RoadmapPlanner:
         """The built roadmap (built on first use)."""
         return self._roadmap if self._roadmap is not None else self.build()
 
-    def _connect(self, rm: Roadmap, x: FloatArray) -> tuple[IntArray, FloatArray]:
-        _, nn = rm.tree.query(x, k=min(self.params.connect_k, rm.nodes.shape[0]))
-        idx = np.atleast_1d(np.asarray(nn, dtype=np.int_))
-        ok = self._edges_valid(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
-        idx = idx[ok]
-        return idx, self.edge_cost(np.broadcast_to(x, (idx.size, 3)), rm.nodes[idx])
-
     def _search(self, start: FloatArray, goal: FloatArray) -> tuple[FloatArray | None, float, str]:
-        """Insert the exact endpoints, run Dijkstra, shortcut: (node path, cost, reason)."""
+        """Join the exact endpoints, search, shortcut: (node path, cost, reason).
+
+        The endpoints join the cached graph through their ``connect_k`` nearest nodes (and
+        each other), at paper Eq. edge costs; those joining edges are checked lazily (as
+        LazyPRM does): only the ones on the best path are checked densely, and a failing one
+        is dropped and the search repeated. Roadmap edges were all checked at build time,
+        so the result is the same best path over valid edges as checking every joining edge
+        first, with two dense checks instead of ``2 connect_k + 1`` in the usual case.
+        """
         rm = self.roadmap
         n = rm.nodes.shape[0]
-        s_idx, s_cost = self._connect(rm, start)
-        t_idx, t_cost = self._connect(rm, goal)
-        edges = [
-            rm.edges,
-            np.column_stack([np.full(s_idx.size, n), s_idx]),
-            np.column_stack([np.full(t_idx.size, n + 1), t_idx]),
-        ]
-        costs = [rm.costs, s_cost, t_cost]
-        if self._edges_valid(start[None], goal[None])[0]:
-            edges.append(np.array([[n, n + 1]]))
-            costs.append(self.edge_cost(start[None], goal[None]))
-        path, cost = _graph_path(n + 2, np.concatenate(edges), np.concatenate(costs), n, n + 1)
-        if not path:
-            return (
-                None,
-                cost,
-                f"no roadmap path (start joins {s_idx.size} nodes, goal {t_idx.size})",
-            )
-        poly = np.vstack([rm.nodes, start, goal])[path]
+        k = min(self.params.connect_k, n)
+        nn = np.asarray(rm.tree.query(np.stack([start, goal]), k=k)[1], dtype=np.int_)
+        s_nn, t_nn = nn.reshape(2, -1)[0], nn.reshape(2, -1)[1]
+        a = np.vstack([np.broadcast_to(start, (k, 3)), np.broadcast_to(goal, (k, 3)), start])
+        b = np.vstack([rm.nodes[s_nn], rm.nodes[t_nn], goal])
+        cost = self.edge_cost(a, b)
+        s_cost, t_cost, direct_cost = cost[:k], cost[k : 2 * k], float(cost[-1])
+        s_state = np.zeros(k, dtype=np.int_)  # 0 unchecked, 1 valid, -1 invalid
+        t_state = np.zeros(k, dtype=np.int_)
+        direct_state = 0
+        dist = pred = None
+        while True:
+            if dist is None or pred is None:
+                live = s_state >= 0
+                if not live.any():
+                    dist, pred = np.full(n, np.inf), np.full(n, -9999)
+                else:
+                    dist, pred = _search_from(rm.adjacency, s_nn[live], s_cost[live])
+            total = np.where(t_state >= 0, dist[t_nn] + t_cost, np.inf)
+            j = int(np.argmin(total))
+            via_direct = direct_state >= 0 and direct_cost <= total[j]
+            if not via_direct and not np.isfinite(total[j]):
+                joined_s, joined_t = int(np.sum(s_state >= 0)), int(np.sum(t_state >= 0))
+                return (
+                    None,
+                    float("inf"),
+                    f"no roadmap path (start joins {joined_s} nodes, goal {joined_t})",
+                )
+            if via_direct:
+                if direct_state == 0:
+                    direct_state = 1 if self._edges_valid(start[None], goal[None])[0] else -1
+                    if direct_state < 0:
+                        continue
+                return np.vstack([start, goal]), direct_cost, ""
+            # the node path to t_nn[j]; its first node joins the start
+            path = [int(t_nn[j])]
+            while pred[path[-1]] != n:
+                path.append(int(pred[path[-1]]))
+            path.reverse()
+            si = int(np.flatnonzero(s_nn == path[0])[0])  # the k nearest are distinct
+            checks = []
+            if s_state[si] == 0:
+                checks.append(("s", si, start, rm.nodes[path[0]]))
+            if t_state[j] == 0:
+                checks.append(("t", j, goal, rm.nodes[path[-1]]))
+            if checks:
+                ok = self._edges_valid(
+                    np.stack([c[2] for c in checks]), np.stack([c[3] for c in checks])
+                )
+                for (side, idx, _, _), good in zip(checks, ok, strict=True):
+                    state = s_state if side == "s" else t_state
+                    state[idx] = 1 if good else -1
+                    if side == "s" and not good:
+                        dist = pred = None  # the start's joins changed: search again
+                if not ok.all():
+                    continue
+            poly = np.vstack([start, rm.nodes[path], goal])
+            cost_total = float(total[j])
+            break
         if self.params.shortcut:
-            piece = float(
-                np.median(np.linalg.norm(np.diff(rm.nodes[rm.edges], axis=1)[:, 0], axis=1))
-            )
-            poly = shortcut_path(poly, self.edge_cost, self._edges_valid, piece)
-        return poly, cost, ""
+            poly = shortcut_path(poly, self.edge_cost, self._segments_valid, rm.piece)
+        return poly, cost_total, ""
 
 
 class JointSpacePlanner(_RoadmapPlanner):
@@ -488,12 +553,20 @@ class JointSpacePlanner(_RoadmapPlanner):
                     f"{label} configuration invalid: {INVALID_REASONS[Invalid(code)]}",
                     self.name,
                 )
+        return self._plan_valid(qs, qt)
+
+    def _plan_valid(self, qs: FloatArray, qt: FloatArray) -> PlanResult:
+        """Search, smooth and verify between two valid configurations (3,) rad."""
         poly_or_none, cost, why_not = self._search(qs, qt)
         if poly_or_none is None:
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
         poly = poly_or_none
-        samples, knots, passes, why = spline_with_repair(
-            poly, self.valid, self.params.path_step_rad, self.params.repair_passes
+        samples, knots, passes, why = smooth_and_check(
+            poly,
+            self.valid,
+            step=self.params.path_step_rad,
+            deviation=self.params.smoothing_deviation_rad,
+            passes=self.params.repair_passes,
         )
         if why:
             return PlanResult(PlanStatus.SPLINE_REPAIR_FAILED, why, self.name, nodes_q_rad=poly)
@@ -510,44 +583,48 @@ class JointSpacePlanner(_RoadmapPlanner):
 
     def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
         """Plan between two tip positions (3,) mm in the patient frame."""
-        ends = []
-        for x, status in (
-            (tip_start_mm, PlanStatus.START_UNREACHABLE),
-            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
-        ):
-            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
-            if isinstance(pre, PlanResult):
-                return pre
-            ends.append(pre)
-        return self.plan_joints(ends[0], ends[1])
+        ends = _endpoints_check(self.kin, self.check_scene, tip_start_mm, tip_goal_mm, self.name)
+        if isinstance(ends, PlanResult):
+            return ends
+        # the tip test above is the configuration test of plan_joints (same scene, IK within
+        # all five limits), so the search starts at once
+        return self._plan_valid(ends[0], ends[1])
 
 
-def _endpoint_check(
-    kin: SaroaKinematics,
-    check_scene: Scene,
-    x: FloatArray,
-    unreachable: PlanStatus,
-    planner: str,
-) -> FloatArray | PlanResult:
-    label = "start" if unreachable == PlanStatus.START_UNREACHABLE else "goal"
-    xv = np.asarray(x, dtype=np.float64).reshape(-1)
-    if xv.shape != (3,) or not np.all(np.isfinite(xv)):
-        return PlanResult(PlanStatus.INVALID_INPUT, f"{label} must be 3 finite numbers", planner)
-    code = int(tip_codes(kin, check_scene, xv[None])[0])
-    where = f"{label} ({xv[0]:.1f}, {xv[1]:.1f}, {xv[2]:.1f}) mm"
-    if code in (Invalid.COLLISION, Invalid.ABOVE_PORT, Invalid.INSERTION):
-        status = PlanStatus.START_INVALID if label == "start" else PlanStatus.GOAL_INVALID
-        return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
-    if code:
-        res = kin.ik(xv[None])
+def _endpoints_check(
+    kin: SaroaKinematics, check_scene: Scene, start: FloatArray, goal: FloatArray, planner: str
+) -> tuple[FloatArray, FloatArray] | PlanResult:
+    """Both endpoints (3,) mm checked in one batch: their ``q1..q3`` (2, 3) rad, or the
+    failure (start first) with its status and reason."""
+    pts = []
+    for label, x in (("start", start), ("goal", goal)):
+        xv = np.asarray(x, dtype=np.float64).reshape(-1)
+        if xv.shape != (3,) or not np.all(np.isfinite(xv)):
+            return PlanResult(
+                PlanStatus.INVALID_INPUT, f"{label} must be 3 finite numbers", planner
+            )
+        pts.append(xv)
+    x2 = np.stack(pts)
+    codes, res = tip_codes_and_ik(kin, check_scene, x2)
+    for i, label in enumerate(("start", "goal")):
+        code = int(codes[i])
+        if code == 0:
+            continue
+        xv = x2[i]
+        where = f"{label} ({xv[0]:.1f}, {xv[1]:.1f}, {xv[2]:.1f}) mm"
+        if code in (Invalid.COLLISION, Invalid.ABOVE_PORT, Invalid.INSERTION):
+            status = PlanStatus.START_INVALID if i == 0 else PlanStatus.GOAL_INVALID
+            return PlanResult(status, f"{where}: {INVALID_REASONS[Invalid(code)]}", planner)
         detail = (
-            kin.limit_violation(res.q5d_rad[0])
+            kin.limit_violation(res.q5d_rad[i])
             if code == Invalid.JOINT_LIMIT
-            else IK_REASONS[IKStatus(int(res.status[0]))]
+            else IK_REASONS[IKStatus(int(res.status[i]))]
         )
         msg = f"{where}: {INVALID_REASONS[Invalid(code)]}" + (f" ({detail})" if detail else "")
-        return PlanResult(unreachable, msg, planner)
-    return np.asarray(kin.ik(xv[None]).q5d_rad[0, :3])
+        status = PlanStatus.START_UNREACHABLE if i == 0 else PlanStatus.GOAL_UNREACHABLE
+        return PlanResult(status, msg, planner)
+    q = np.asarray(res.q5d_rad[:, :3])
+    return q[0], q[1]
 
 
 def _verify_clearance(
@@ -562,10 +639,9 @@ def _verify_clearance(
     passes: int,
     cost: float,
 ) -> PlanResult:
-    clear = scene.min_clearance_mm(tip)
-    worst_name = min(clear, key=lambda k: clear[k][0])
-    worst, i = clear[worst_name]
-    if worst < params.min_clearance_mm:
+    low = scene.clearance_below_mm(tip, params.min_clearance_mm)
+    if low is not None:
+        worst_name, worst, i = low
         return PlanResult(
             PlanStatus.CLEARANCE_TOO_LOW,
             f"clearance to {worst_name} {worst:.2f} mm < {params.min_clearance_mm:.2f} mm "
@@ -575,7 +651,7 @@ def _verify_clearance(
         )
     return PlanResult(
         PlanStatus.SUCCESS,
-        f"path found ({passes} spline repair passes)",
+        f"path found ({passes} smoothing repair passes)",
         planner,
         q5d,
         tip,
@@ -637,23 +713,22 @@ class PositionSpacePlanner(_RoadmapPlanner):
 
     def plan(self, tip_start_mm: FloatArray, tip_goal_mm: FloatArray) -> PlanResult:
         """Plan between two tip positions (3,) mm in the patient frame."""
-        ends = []
-        for x, status in (
-            (tip_start_mm, PlanStatus.START_UNREACHABLE),
-            (tip_goal_mm, PlanStatus.GOAL_UNREACHABLE),
-        ):
-            pre = _endpoint_check(self.kin, self.check_scene, x, status, self.name)
-            if isinstance(pre, PlanResult):
-                return pre
-            ends.append(np.asarray(x, dtype=np.float64).reshape(3))
-        xs, xt = ends
+        ends = _endpoints_check(self.kin, self.check_scene, tip_start_mm, tip_goal_mm, self.name)
+        if isinstance(ends, PlanResult):
+            return ends
+        xs = np.asarray(tip_start_mm, dtype=np.float64).reshape(3)
+        xt = np.asarray(tip_goal_mm, dtype=np.float64).reshape(3)
         poly_or_none, cost, why_not = self._search(xs, xt)
         if poly_or_none is None:
             return PlanResult(PlanStatus.NO_PATH, why_not, self.name)
         poly_x = poly_or_none
         step_mm = 0.5 * self.params.edge_step_mm
-        samples, knots, passes, why = spline_with_repair(
-            poly_x, self.valid, step_mm, self.params.repair_passes
+        samples, knots, passes, why = smooth_and_check(
+            poly_x,
+            self.valid,
+            step=step_mm,
+            deviation=self.params.smoothing_deviation_mm,
+            passes=self.params.repair_passes,
         )
         poly_q = self.kin.ik(poly_x).q5d_rad[:, :3]
         if why:

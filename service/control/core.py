@@ -39,8 +39,9 @@ from numpy.typing import NDArray
 from drivers.base import ArmDriver, Lifecycle, MeasuredState
 from drivers.errors import DriverError, EnableTimeoutError
 from planning.kinematics import SaroaKinematics
+from planning.mesh import load_scene
 from planning.robot import JOINT_NAMES, RobotDescription
-from planning.scene import Scene, SceneError, load_scene
+from planning.scene import Scene, SceneError
 from safety.config import SafetyLimits, production_limits
 from safety.events import Check, SafetyEvent, Severity
 from safety.monitor import MonitorState

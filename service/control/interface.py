@@ -208,7 +208,7 @@ class MonitorSpec:
     """Which safety monitor the control process runs (``configure_monitor``).
 
     ``scene``: a built-in scene name (``"bladder"``, ``"cholecystectomy"``) or the path of a
-    scene file, as :func:`planning.scene.load_scene` takes it; the monitor checks clearance
+    scene file, as :func:`planning.mesh.load_scene` takes it; the monitor checks clearance
     against it. ``tip_speed_max_mm_s``: the tip-speed limit the trajectories were timed with
     (the default is :data:`safety.config.TIP_SPEED_MAX_MM_S`). The timing limits come from
     :func:`safety.config.production_limits` at the control process's period.
