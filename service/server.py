@@ -341,7 +341,7 @@ class SaroaService:
         interface = s.bus.interface
         simulated = s.bus.simulated_arm and interface == "virtual"
         return ControlConfig(
-            run_dir=str(s.data_dir),
+            run_dir=str(_run_dir(s)),
             monitor=MonitorSpec("bladder", tip_speed_max_mm_s=s.tip_speed_max_mm_s),
             rate_hz=s.rate_hz,
             interface="unixcan" if interface == "virtual" else interface,
@@ -1740,6 +1740,16 @@ class SaroaService:
             port_mm=port,
             realtime=st.realtime.to_json(),
         )
+
+
+def _run_dir(s: ServiceSettings) -> Path:
+    """The folder the control process is found by: the data folder, or the journal's folder
+    when the journal lives elsewhere (the journal's owner owns the arm, as ``serve``'s lock
+    says: ``service.serve_main.lock_paths``)."""
+    data = s.data_dir.resolve()
+    if s.journal_path.resolve().is_relative_to(data):
+        return data
+    return s.journal_path.parent.resolve()
 
 
 def _finish(query: zenoh.Query) -> None:
