@@ -25,7 +25,7 @@ from service import api
 from service.client import SaroaClient, ServiceError
 from service.control.interface import MonitorSpec
 from service.journal import read_journal
-from service.server import SaroaService
+from service.server import RECORD_AFTER_STOP_S, SaroaService
 from service.settings import load_settings
 
 preload()
@@ -309,7 +309,12 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     # the recording holds the plan's trajectory and the resumed segment's, for replay
     from service.recording import check_recording
 
+    # the recording goes on for RECORD_AFTER_STOP_S after the final (the arm after the stop)
+    t_end = time.monotonic() + RECORD_AFTER_STOP_S + 5.0
     summary = check_recording(final.metrics["recording"])
+    while not summary.ok and time.monotonic() < t_end:
+        time.sleep(0.5)
+        summary = check_recording(final.metrics["recording"])
     assert summary.ok, summary.reason
     assert {"trajectory/q_rad", "trajectory/segment_2/q_rad"} <= set(summary.entity_paths), (
         summary.entity_paths
