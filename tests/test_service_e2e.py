@@ -188,7 +188,8 @@ def test_concurrent_plan_requests_all_answered(service) -> None:  # type: ignore
     for t in threads:
         t.join(60)
     assert len(out) == 4
-    assert all(isinstance(r, api.PlanResponse) and r.status == "success" for r in out), out
+    summary = [r if isinstance(r, Exception) else (r.status, r.reason) for r in out]
+    assert all(isinstance(r, api.PlanResponse) and r.status == "success" for r in out), summary
     assert len({r.plan_id for r in out if isinstance(r, api.PlanResponse)}) == 4
 
 
