@@ -135,6 +135,12 @@ MIN_LENGTH_RAD = 1e-6
 """Paths shorter than this (5-D chord length, rad) but not zero are ``PATH_TOO_SHORT``."""
 DUPLICATE_TOL_RAD = 1e-9
 """Consecutive samples closer than this are duplicates and dropped."""
+SHORT_PATH_RAD = 1e-3
+"""Paths shorter than this (5-D chord length, rad: about 0.5 mm at the tip) are timed with
+one septic smoothstep in time (rest to rest, zero acceleration and jerk at both ends),
+stretched until every limit holds, instead of TOPPRA, which is ill-conditioned on them (a
+2e-6 rad path, a measured start a few encoder counts from the goal, was 'not controllable')."""
+SHORT_PATH_MAX_TRIES = 40
 PATH_TOLERANCE_RAD = 1e-3
 """Default resolution tolerance (see ``_resolution_error``), rad: about 0.5 mm at the tip."""
 POSITION_TOL_RAD = 1e-9
@@ -837,6 +843,58 @@ def _verify(
     return _Check(ratios, qd_r, qdd_r, "", False, qddd_r)
 
 
+def _septic(tau: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``s = 35 t^4 - 84 t^5 + 70 t^6 - 20 t^7`` and its first three derivatives in ``t``:
+    rest to rest with zero acceleration and jerk at both ends."""
+    t = tau
+    s = t**4 * (35.0 - 84.0 * t + 70.0 * t**2 - 20.0 * t**3)
+    d1 = t**3 * (140.0 - 420.0 * t + 420.0 * t**2 - 140.0 * t**3)
+    d2 = t**2 * (420.0 - 1680.0 * t + 2100.0 * t**2 - 840.0 * t**3)
+    d3 = t * (840.0 - 5040.0 * t + 8400.0 * t**2 - 4200.0 * t**3)
+    return s, d1, d2, d3
+
+
+def _time_short(
+    path: _Path,
+    tip: _Tip,
+    lo: FloatArray,
+    hi: FloatArray,
+    vel: FloatArray,
+    acc: FloatArray,
+    tip_max: float,
+    jerk: FloatArray,
+    period: float,
+) -> tuple[_Samples, _Check, int] | None:
+    """A short path timed by one septic smoothstep in time, stretched (by whole periods,
+    at least 1.2x per try) until :func:`_verify` passes; None if it never does."""
+    probe = np.linspace(0.0, 1.0, 65)
+    d1 = np.max(np.abs(path(probe, 1)), axis=0)
+    d2 = np.max(np.abs(path(probe, 2)), axis=0)
+    d3 = np.max(np.abs(path(probe, 3)), axis=0)
+    # the smoothstep's peaks for T = 1: s' 2.1875, s'' 7.5132, s''' 52.5
+    t_min = max(
+        float(np.max(2.1875 * d1 / vel)),
+        float(np.max(np.sqrt((7.5132 * d1 + 2.1875**2 * d2) / acc))),
+        float(np.max(np.cbrt((52.5 * d1 + 3 * 2.1875 * 7.5132 * d2 + 2.1875**3 * d3) / jerk))),
+        2.0 * period,
+    )
+    n = max(2, math.ceil(t_min / period - 1e-9))
+    for tries in range(1, SHORT_PATH_MAX_TRIES + 1):
+        t_end = n * period
+        t_s = np.arange(n + 1, dtype=np.float64) * period
+        sig, a1, a2, a3 = _septic(t_s / t_end)
+        sig[-1] = 1.0
+        law = jerk_timing.TimeLaw(t_s, sig, a1 / t_end, a2 / t_end**2, a3 / t_end**3)
+        smp = _sample_jerk(law, path, tip)
+        chk = _verify(smp, lo, hi, vel, acc, tip_max, jerk, period, True)
+        if not chk.reason:
+            return smp, chk, tries
+        if chk.position:
+            return None
+        n = max(n + 1, math.ceil(n * 1.2))
+    return None
+
+
 def _resolution_error(sig: FloatArray, qk: FloatArray) -> tuple[float, int] | None:
     """How well the samples resolve the path: the largest distance (rad) from a sample to the
     spline through every other sample, and that sample's index; None below 5 samples.
@@ -1049,6 +1107,24 @@ def time_parameterize(
                 + ("" if np.all(np.isfinite(probe)) else " with non-finite values"),
             )
     tip_model = _Tip(tip_fn, None if tip_samples is None else CubicSpline(sig, tip_samples[keep]))
+
+    if length < SHORT_PATH_RAD:
+        short = _time_short(path, tip_model, lo, hi, vel, acc, tip_max, jerk, period)
+        if short is not None:
+            smp, chk, tries = short
+            return result(
+                TimingStatus.SUCCESS,
+                f"timed: {smp.t[-1]:.3f} s, {smp.t.size} samples, a septic smoothstep over "
+                f"the {length:.2e} rad path (shorter than {SHORT_PATH_RAD:g} rad), {tries} "
+                "stretch(es)",
+                t_s=smp.t,
+                q_rad=smp.q,
+                qd_rad_s=smp.qd,
+                qdd_rad_s2=smp.qdd,
+                duration_s=float(smp.t[-1]),
+                limit_ratios=chk.ratios,
+                attempts=1,
+            )
 
     # ---- TOPPRA with back-off, verified at the control period
     tp = _toppra()

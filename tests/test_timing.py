@@ -605,3 +605,22 @@ def test_resume_and_realignment_are_jerk_limited(scene_paths: dict[str, FloatArr
     np.testing.assert_allclose(
         [j.qddd_max_rad_s3 for j in move.trajectory.limits_used], 0.25 * rob.qddd_max_rad_s3
     )
+
+
+@pytest.mark.parametrize("eps_rad", [1e-6, 1e-5, 1e-4, 4e-4])
+def test_a_path_a_few_encoder_counts_long_is_timed(eps_rad: float) -> None:
+    """A plan from a measured start a few counts off the goal: a path of microradians. TOPPRA
+    answered "Instance is not controllable" for a 7.5e-6 rad one (the service's concurrent
+    plans failed on it); now a septic smoothstep times it, within every limit, at rest with
+    zero acceleration at both ends."""
+    k = kin()
+    goal = np.asarray(k.ik_one(np.array([795.0, 20.0, -365.0])))
+    start = goal[:3] + np.array([eps_rad, -eps_rad, eps_rad])
+    path = k.full_config(np.linspace(start, goal[:3], 2))
+    traj = time_parameterize(path, robot(), k)
+    assert traj.ok, traj.reason
+    assert_within_limits(traj, k)
+    np.testing.assert_allclose(traj.q_rad[0], path[0])
+    np.testing.assert_allclose(traj.q_rad[-1], path[-1])
+    assert np.all(traj.qd_rad_s[[0, -1]] == 0.0)
+    assert float(np.max(np.abs(traj.qdd_rad_s2[0]))) < 1e-9
