@@ -473,6 +473,10 @@ def _reply(
 
 
 def _fault_reason(why: str, next_cmd: str = "reset") -> str:
+    """A FAULT reason that names the next command (once: a reason that already says what to
+    send is kept as it is)."""
+    if "send " in why.rsplit(";", 1)[-1] or why.rstrip().endswith(("send recover", "send reset")):
+        return why
     return f"{why}; send {next_cmd}"
 
 

@@ -75,7 +75,6 @@ from service.control.interface import (
     EventKind,
     MonitorSpec,
     SegmentSpec,
-    ServoSpec,
     TelemetryBatch,
 )
 from service.journal import Journal, interrupted_operations, recording_status
@@ -89,6 +88,7 @@ from service.zenoh_edge import open_service_session
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger("saroa.service")
+ServoSpec: Any = None  # TEMP-SERVO
 
 # A valid resting configuration for the simulated arm when the service starts (the bladder
 # scene's default start, reachable within all limits); a real arm reports its own.
@@ -1083,6 +1083,16 @@ class SaroaService:
         return None
 
     def _prepare_recover(self, job: lc.Prepare) -> lc.Prepared:
+        assert self.control is not None
+        st = self._status_now()
+        if any(d != "OPERATION ENABLED" for d in st.drive_states):
+            # a quick stop leaves the drives in QUICK STOP ACTIVE, holding: back to OPERATION
+            # ENABLED (holding the same position) before the realignment can run
+            res = self.control.enable(timeout_s=self.settings.bus.enable_timeout_s)
+            if not res.ok:
+                return lc.Prepared(
+                    job.op_id, False, f"recover: cannot re-enable the drives: {_result_text(res)}"
+                )
         st = self._wait_at_rest(AT_REST_WAIT_S)
         if not (st.alive and st.feedback_ok):
             raise StateStale(f"recover: no valid measured state ({st.feedback_reason})")
@@ -1762,10 +1772,13 @@ def _finish(query: zenoh.Query) -> None:
 
 def _initial_life(st: ControlStatus) -> lc.Life:
     """The lifecycle's first state, from the arm as the control process has it: a new one
-    comes up disabled; one taken over from a service that died holds the arm (latched)."""
+    comes up disabled; one taken over from a service that died holds the arm (latched; the
+    drives OPERATION ENABLED or, after the stop, QUICK STOP ACTIVE: powered, holding)."""
     from drivers.base import Lifecycle
 
-    if st.lifecycle is not Lifecycle.ACTIVE:
+    holding = ("OPERATION ENABLED", "QUICK STOP ACTIVE")
+    powered = bool(st.drive_states) and all(d in holding for d in st.drive_states)
+    if st.lifecycle is not Lifecycle.ACTIVE and not powered:
         return lc.Life()
     if st.monitor_latched:
         cause = (st.monitor_cause or {}).get("reason", "latched")

@@ -528,17 +528,20 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
 
 
 def test_a_plan_never_starts_under_a_realignment_monitor(own_service) -> None:  # type: ignore[no-untyped-def]
-    """The realignment's monitor widens the pivot limit; the control process refuses a normal
-    move under it, and the execute is answered rejected with the reason."""
-    svc, client = own_service
+    """The realignment's monitor widens the pivot limit: the control process refuses a normal
+    segment under it (and the service puts the normal monitor back before any plan)."""
+    svc, _client = own_service
     assert svc.control is not None
+    stored, resp = svc.plan(goal(NEAR[0]))
+    assert stored is not None, resp.reason
     res = svc.control.configure_monitor(
         MonitorSpec("bladder", realignment_pivot_error_start_mm=0.5)
     )
     assert res.ok, res.reason
     try:
-        resp = client.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
-        assert not resp.accepted and "realign" in resp.reason, resp.reason
+        spec = svc._segment_spec("test-op", 1, stored.trajectory)
+        refused = svc.control.start_segment(spec)
+        assert not refused.ok and "realign" in refused.reason, refused.reason
     finally:
         assert svc.control.configure_monitor(MonitorSpec("bladder")).ok
 
