@@ -108,6 +108,10 @@ _REQUEST_OUTCOME = {
     "stop": Outcome.STOPPED_BY_SAFETY,
 }
 
+_REQUESTED_STOPS = (Outcome.PAUSED, Outcome.CANCELLED, Outcome.SUCCEEDED)
+"""Stops a safety finding overrides (the same ramp goes on, the run ends stopped by safety):
+a pause's, a cancel's, and a subclass's own (the servo's deadman, ending ``SUCCEEDED``)."""
+
 RampFn = Callable[[int], FloatArray]
 """Given the trajectory index reached, the controlled-stop ramp's setpoints (K, 5)."""
 
@@ -280,7 +284,9 @@ class Execution:
 
     ``q_rad`` (K, 5) sampled at ``control_period_s``; ``ramp`` builds the controlled-stop
     ramp from the trajectory index reached. ``settle_tolerance_rad`` and ``settle_timeout_s``
-    decide when the arm is at the goal after the last setpoint. Thread-safe controls:
+    decide when the arm is at the goal after the last setpoint; ``extra_log_rows`` makes
+    the cycle log longer than the trajectory needs (a subclass that makes its setpoints as
+    it goes). Thread-safe controls:
     :meth:`cancel` (controlled stop), :meth:`pause` (the same stop, ending ``PAUSED``) and
     :meth:`estop` (quick stop).
 
@@ -300,6 +306,7 @@ class Execution:
         settle_tolerance_rad: float = 0.005,
         settle_timeout_s: float = 1.0,
         on_cycle: Callable[[int, float, FloatArray | None, MeasuredState], None] | None = None,
+        extra_log_rows: int = 0,
     ) -> None:
         self.driver = driver
         self.guard = guard
@@ -309,7 +316,7 @@ class Execution:
         self.settle_tol = settle_tolerance_rad
         self.settle_cycles = max(int(settle_timeout_s / control_period_s), 1)
         self.on_cycle = on_cycle
-        extra = self.settle_cycles + int(5.0 / control_period_s)
+        extra = self.settle_cycles + int(5.0 / control_period_s) + max(int(extra_log_rows), 0)
         self.log = CycleLog(self.q.shape[0] + extra)
         self.phase = Phase.RUNNING
         self.k = 0
@@ -333,6 +340,9 @@ class Execution:
         self._stop_kind: Outcome | None = None
         self._stop_from: int | None = None
         self._estop: GuardDecision | None = None
+        self._end_reason: str | None = None
+        """Set by a subclass's own controlled stop that ends ``SUCCEEDED`` (a servo's
+        deadman): the reason the run ends with once the arm has settled."""
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
@@ -344,6 +354,10 @@ class Execution:
     def done(self) -> bool:
         """The execution has ended (:attr:`result` is set)."""
         return self.phase is Phase.DONE
+
+    @property
+    def _ramping(self) -> bool:
+        return self.phase is Phase.STOP_RAMP
 
     def cancel(self, reason: str = "cancelled by request") -> None:
         """Controlled stop along the path (thread-safe)."""
@@ -415,18 +429,18 @@ class Execution:
             elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
                 self._stop_kind = _REQUEST_OUTCOME[request]
-            elif request == "stop" and self._stop_kind in (Outcome.PAUSED, Outcome.CANCELLED):
+            elif request == "stop" and self._stop_kind in _REQUESTED_STOPS:
                 # a safety stop while a requested ramp runs: the same ramp, ending stopped
                 self._stop_kind = Outcome.STOPPED_BY_SAFETY
                 self._trip = (i, GuardDecision(GuardAction.CONTROLLED_STOP, True, reason))
-            elif request == "cancel" and self._stop_kind is Outcome.PAUSED:
-                # cancelled while its pause ramp runs: the same ramp, but it ends the run
+            elif request == "cancel" and self._stop_kind in (Outcome.PAUSED, Outcome.SUCCEEDED):
+                # cancelled while its pause (or deadman) ramp runs: the same ramp, but it
+                # ends the run cancelled
                 self._stop_kind = Outcome.CANCELLED
-                if self._trip is not None:
-                    self._trip = (
-                        self._trip[0],
-                        GuardDecision(GuardAction.CONTROLLED_STOP, True, reason),
-                    )
+                self._trip = (
+                    self._trip[0] if self._trip is not None else i,
+                    GuardDecision(GuardAction.CONTROLLED_STOP, True, reason),
+                )
         if fb.action is GuardAction.QUICK_STOP:
             self._quick_stop(fb, i, measured, t_plan, now_s, late)
             return
@@ -435,7 +449,9 @@ class Execution:
         elif fb.action is GuardAction.CONTROLLED_STOP:
             self._safety_during_stop(fb, i)
 
-        sp, kind = self._next_setpoint()
+        sp, kind = self._next_setpoint(i, now_s)
+        if self.done:  # its own stop failed: quick-stopped, already logged
+            return
         if sp is not None:
             dec = self.guard.on_setpoint(sp, self._last_sent, self.period_s, now_s)
             if not dec.send or dec.action is GuardAction.QUICK_STOP:
@@ -460,14 +476,49 @@ class Execution:
         if self.phase is Phase.SETTLING:
             self._settle(measured)
 
-    def _next_setpoint(self) -> tuple[FloatArray | None, int]:
+    def _running_setpoint(self, i: int, now_s: float) -> tuple[FloatArray | None, int]:
+        """The next setpoint while RUNNING (cycle ``i`` at ``now_s``): the trajectory's next
+        row. A subclass that makes its setpoints as it goes (the servo) overrides this; it
+        may start its own stop (:meth:`_begin_own_stop`) and return the ramp's first row."""
+        del i, now_s
+        sp = self.q[self.k]
+        self.k += 1
+        if self.k >= self.q.shape[0]:
+            self.phase = Phase.SETTLING
+        return sp, KIND_TRAJECTORY
+
+    def _begin_own_stop(self, reason: str) -> bool:
+        """A controlled stop (the ramp of ``ramp_fn``) that is neither a request nor a trip:
+        the run ends ``SUCCEEDED`` with ``reason`` once settled (a servo's deadman). False if
+        the ramp could not be made (the run was quick-stopped instead)."""
+        self._stop_kind = Outcome.SUCCEEDED
+        self._end_reason = reason
+        self._stop_from = max(self.k - 1, 0)
+        try:
+            ramp = np.asarray(self.ramp_fn(self._stop_from), dtype=np.float64)
+        except Exception as exc:  # a broken ramp must still stop the arm
+            self._quick_stop(
+                GuardDecision(GuardAction.QUICK_STOP, False, f"stop ramp failed: {exc!r}"),
+                self.log.n,
+                None,
+                float("nan"),
+                float("nan"),
+                float("nan"),
+            )
+            return False
+        self._ramp = ramp.reshape(-1, 5)
+        self._ramp_i = 0
+        self.phase = Phase.STOP_RAMP
+        return True
+
+    def _next_setpoint(self, i: int, now_s: float) -> tuple[FloatArray | None, int]:
         if self.phase is Phase.RUNNING:
-            sp = self.q[self.k]
-            self.k += 1
-            if self.k >= self.q.shape[0]:
-                self.phase = Phase.SETTLING
-            return sp, KIND_TRAJECTORY
-        if self.phase is Phase.STOP_RAMP:
+            sp, kind = self._running_setpoint(i, now_s)
+            if self.done:
+                return None, KIND_HOLD
+            if kind == KIND_TRAJECTORY or not self._ramping:
+                return sp, kind
+        if self._ramping:
             assert self._ramp is not None
             if self._ramp_i < self._ramp.shape[0]:
                 sp = self._ramp[self._ramp_i]
@@ -503,7 +554,7 @@ class Execution:
         """The monitor asks for a controlled stop while one (a cancel's or a pause's) is
         already ramping: the same ramp goes on, but the run ends stopped by safety, for the
         monitor's reason, not as the request's cancel or pause."""
-        if self._stop_kind in (Outcome.CANCELLED, Outcome.PAUSED):
+        if self._stop_kind in _REQUESTED_STOPS:
             self._stop_kind = Outcome.STOPPED_BY_SAFETY
             self._trip = (i, dec)
 
@@ -539,7 +590,9 @@ class Execution:
                 dec = self._trip[1]
                 self._finish(self._stop_kind or Outcome.STOPPED_BY_SAFETY, dec.reason)
             elif at_rest:
-                self._finish(Outcome.SUCCEEDED, "trajectory completed; arm at the goal")
+                self._finish(
+                    Outcome.SUCCEEDED, self._end_reason or "trajectory completed; arm at the goal"
+                )
             else:
                 self._finish(Outcome.FAILED, "arm did not settle at the goal within the timeout")
 

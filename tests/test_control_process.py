@@ -30,6 +30,7 @@ from service.control.interface import (
     Outcome,
     ResultCode,
     SegmentSpec,
+    ServoSpec,
 )
 from service.control.server import CMD_SOCKET, control_dir
 from service.planning_job import PlanningContext
@@ -198,6 +199,81 @@ def test_quick_stop_never_blocks_latches_and_ends_the_segment(arm: ProcessArmCon
     time.sleep(0.5)
     assert set(arm.sim.states()) == {"QUICK STOP ACTIVE"}
     # reset takes it back (the drives are enabled again, the latch cleared)
+    r = arm.reset()
+    assert r.ok, r
+
+
+def test_a_servo_follows_datagrams_then_its_deadman_ends_it_and_a_quick_stop_cancels_one(
+    arm: ProcessArmControl,
+) -> None:
+    """servo_target goes out as a datagram (no reply awaited): a 50 Hz stream moves the tip
+    10 mm, then the deadman ends the servo (succeeded) within the limits; a malformed and a
+    stray datagram change nothing; a quick stop ends a second servo (cancelled, latched)."""
+    if arm.status().monitor_latched:
+        assert arm.reset().ok
+    qd = np.asarray(CTX.robot.qd_max_rad_s)
+    qdd = np.asarray(CTX.robot.qdd_max_rad_s2)
+    q0 = arm.status().measured_q_rad
+    on = CTX.kin.full_config(q0[None, :3])[0]
+    if np.max(np.abs(on - q0)) > 5e-4:  # an earlier test's quick stop left it off the port
+        r = arm.start_servo(ServoSpec("servo-off", on, qd, qdd, 0.5))
+        assert r.code is ResultCode.START_MISMATCH and r.next_step == "send recover", r
+        # what recover does: a timed move of the wrist onto the constraint
+        align = time_parameterize(
+            np.vstack([q0, on]), CTX.robot, CTX.kin, control_period_s=PERIOD_S
+        )
+        assert align.ok and arm.start_segment(spec("servo-align", align)).ok
+        ev = arm.wait_event(EventKind.SEGMENT_ENDED, 10.0, segment_id="servo-align")
+        assert ev is not None and ev.outcome is Outcome.SUCCEEDED, ev
+        q0 = arm.status().measured_q_rad
+    arm.telemetry()
+    tip0 = CTX.kin.tip_mm(q0[None, :3])[0]
+
+    def target(dy_mm: float) -> np.ndarray:
+        return np.asarray(CTX.kin.ik_one(tip0 + np.array([0.0, dy_mm, 0.0])))
+
+    # a deadman of 0.5 s: this test's own 50 Hz loop shares a loaded machine (the 0.1 s
+    # deadman is stepped in tests/test_control_servo.py)
+    r = arm.start_servo(ServoSpec("servo-a", target(0.2), qd, qdd, 0.5))
+    assert r.ok, r
+    assert arm.servo_target("servo-x", target(0.2)).code is ResultCode.NOT_FOUND
+    qs = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    servo_sock = str(control_dir(arm.config.run_dir) / "servo.sock")
+    qs.sendto(b"SV:\xff garbage", servo_sock)  # dropped, nothing happens
+    t0 = time.monotonic()
+    sent = 0
+    while (t := time.monotonic() - t0) < 1.8:  # the arm's joint accelerations: ~1.2 s
+        res = arm.servo_target("servo-a", target(min(10.0 * t / 0.8, 10.0)))
+        assert res.ok, (res, arm.events())
+        sent += 1
+        time.sleep(0.02)
+    qs.close()
+    ev = arm.wait_event(EventKind.SEGMENT_ENDED, 5.0, segment_id="servo-a")
+    assert ev is not None and ev.outcome is Outcome.SUCCEEDED, ev
+    assert "deadman" in ev.reason and ev.trip is None, ev
+    assert ev.stop_q_rad is not None
+    tel = arm.telemetry()
+    rows = tel.segment_id == "servo-a"
+    sp = tel.setpoint_rad[rows]
+    sp = sp[np.all(np.isfinite(sp), axis=1)]
+    assert sp.shape[0] > 100
+    assert float(np.max(CTX.kin.pivot_error_mm(sp))) < 1e-6  # every setpoint on the constraint
+    tip_end = CTX.kin.tip_mm(sp[-1:, :3])[0]
+    assert abs(tip_end[1] - tip0[1] - 10.0) < 0.5, tip_end - tip0
+    assert arm.servo_target("servo-a", target(10.0)).code is ResultCode.NOT_FOUND
+    # a second servo, quick-stopped while it moves
+    q1 = arm.status().measured_q_rad
+    tip1 = CTX.kin.tip_mm(q1[None, :3])[0]
+    back = np.asarray(CTX.kin.ik_one(tip1 - np.array([0.0, 8.0, 0.0])))
+    assert arm.start_servo(ServoSpec("servo-b", back, qd, qdd, 0.5)).ok
+    for _ in range(10):
+        arm.servo_target("servo-b", back)
+        time.sleep(0.02)
+    assert arm.quick_stop("test: servo").ok
+    ev = arm.wait_event(EventKind.SEGMENT_ENDED, 5.0, segment_id="servo-b")
+    assert ev is not None and ev.outcome is Outcome.CANCELLED, ev
+    assert ev.trip is not None and ev.trip["check"] == "emergency_stop", ev.trip
+    assert arm.start_servo(ServoSpec("servo-c", back, qd, qdd, 0.1)).code is ResultCode.LATCHED
     r = arm.reset()
     assert r.ok, r
 

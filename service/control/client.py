@@ -9,9 +9,9 @@ drivers.sim_arm --interface unixcan``, also in its own session, at a FIFO priori
 control process's: it stands for hardware). Both outlive the service if it dies; ``close()``
 stops them.
 
-Three paths to the control process: a command connection (one request at a time, under a
-lock), a link connection (a poll thread: status, events, the keepalive) and a datagram
-socket for quick stops (no lock, no wait).
+Four paths to the control process: a command connection (one request at a time, under a
+lock), a link connection (a poll thread: status, events, the keepalive), and two datagram
+sockets, for quick stops and for servo targets (no lock, no wait).
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ from service.control.interface import (
     ResultCode,
     SegmentSpec,
     SegmentStatus,
+    ServoSpec,
     SimArmHandle,
     TelemetryBatch,
 )
@@ -62,6 +63,7 @@ from service.control.server import (
     CMD_SOCKET,
     INFO_FILE,
     QS_SOCKET,
+    SERVO_SOCKET,
     SIM_SOCKET,
     control_dir,
     make_private_dir,
@@ -259,6 +261,8 @@ class ProcessArmControl(ArmControl):
         self._cmd: socket.socket | None = None
         self._link: socket.socket | None = None
         self._qs: socket.socket | None = None
+        self._servo_id: str | None = None
+        """The servo this object started, until its SEGMENT_ENDED arrives."""
         self._cmd_lock = threading.Lock()
         self._ring: TelemetryRing | None = None
         self._ring_lock = threading.Lock()
@@ -365,6 +369,16 @@ class ProcessArmControl(ArmControl):
             link.close()
             cmd.close()
             return ControlResult.refused(ResultCode.LINK, f"telemetry ring: {exc}")
+        if reply.get("protocol") != protocol.PROTOCOL_VERSION:
+            link.close()
+            cmd.close()
+            ring.close()
+            return ControlResult.refused(
+                ResultCode.LINK,
+                f"the control process speaks link protocol {reply.get('protocol')!r}, this "
+                f"service {protocol.PROTOCOL_VERSION}: a takeover across versions is refused",
+                "stop that control process (SIGTERM), then start again",
+            )
         self._link, self._cmd, self._ring = link, cmd, ring
         self._pid = int(reply.get("pid", 0))
         self._orphaned_s = float(reply.get("orphaned_s", 0.0))
@@ -553,6 +567,8 @@ class ProcessArmControl(ArmControl):
                 if e.seq > self._ack:
                     self._events.append(e)
                     self._ack = e.seq
+                    if e.kind is EventKind.SEGMENT_ENDED and e.segment_id == self._servo_id:
+                        self._servo_id = None
         return True
 
     def _mark_lost(self, reason: str) -> None:
@@ -642,6 +658,50 @@ class ProcessArmControl(ArmControl):
         except (TypeError, ValueError) as exc:
             return ControlResult.refused(ResultCode.BAD_INPUT, f"segment: {exc}")
         return self._request({"op": "start_segment", **header}, arrays, bound_s=2.0)
+
+    def start_servo(self, spec: ServoSpec) -> ControlResult:
+        if not isinstance(spec, ServoSpec):
+            raise TypeError(f"start_servo takes a ServoSpec, not {type(spec).__name__}")
+        try:
+            header, arrays = protocol.servo_to_msg(spec)
+        except (TypeError, ValueError) as exc:
+            return ControlResult.refused(ResultCode.BAD_INPUT, f"servo: {exc}")
+        res = self._request({"op": "start_servo", **header}, arrays)
+        if res.ok:
+            self._servo_id = spec.segment_id
+        return res
+
+    def servo_target(self, segment_id: str, q_target_rad: FloatArray) -> ControlResult:
+        if self._closed or not self._started:
+            return ControlResult.refused(ResultCode.CLOSED, "the control link is not open")
+        sid = str(segment_id)
+        if sid != self._servo_id:
+            running = f"running: {self._servo_id}" if self._servo_id else "none running"
+            return ControlResult.refused(
+                ResultCode.NOT_FOUND, f"no running servo {sid!r} ({running})", "start a servo"
+            )
+        try:
+            q = np.asarray(q_target_rad, dtype=np.float64)
+            if q.shape != (5,) or not np.all(np.isfinite(q)):
+                raise ValueError(f"shape {q.shape}, finite: {bool(np.all(np.isfinite(q)))}")
+            body = protocol.encode_servo_target(sid, q)
+        except (TypeError, ValueError) as exc:
+            return ControlResult.refused(
+                ResultCode.BAD_INPUT, f"servo target must be 5 finite values (rad): {exc}"
+            )
+        qs = self._qs
+        if qs is None:
+            return ControlResult.refused(ResultCode.LINK, "no control process attached")
+        try:
+            qs.sendto(body, socket.MSG_DONTWAIT, str(self.cdir / SERVO_SOCKET))
+        except OSError as exc:
+            return ControlResult.refused(
+                ResultCode.LINK,
+                f"servo target not delivered ({exc!r}): the control process is gone or "
+                "behind; its deadman stops the servo",
+                "check the control process",
+            )
+        return ControlResult.success(f"servo target sent to {sid}")
 
     def pause(self, segment_id: str) -> ControlResult:
         return self._request({"op": "pause", "segment_id": str(segment_id)})

@@ -47,6 +47,8 @@ from safety.monitor import MonitorState
 from safety.realign import realignment_limits
 from service.control.interface import (
     SEGMENT_ID_MAX_CHARS,
+    SERVO_DEADMAN_MAX_S,
+    SERVO_SESSION_MAX_S,
     ControlEvent,
     ControlResult,
     EventKind,
@@ -55,8 +57,16 @@ from service.control.interface import (
     ResultCode,
     SegmentSpec,
     SegmentStatus,
+    ServoSpec,
 )
 from service.control.ring import TelemetryRing
+from service.control.servo import (
+    ConstraintMap,
+    ServoExecution,
+    TargetCheck,
+    check_target,
+    servo_caps,
+)
 from service.safety_shell import SafetyShell
 from service.streamer import KIND_HOLD, Execution, Outcome, Phase
 
@@ -80,6 +90,8 @@ velocity estimate can read zero while a drive still settles after a quick stop."
 FEEDBACK_WAIT_S = 1.0
 """``enable``/``reset`` wait this long for every joint to report (MoveIt's current-state
 wait)."""
+SERVO_REFUSAL_REPORT_S = 1.0
+"""A servo's dropped targets are reported (SERVO_TARGET_REFUSED) at most this often."""
 _SEGMENT_ID = re.compile(rf"^[A-Za-z0-9_.:-]{{1,{SEGMENT_ID_MAX_CHARS}}}$")
 
 
@@ -95,14 +107,21 @@ class TimedPath:
 
 @dataclass
 class _Segment:
-    spec: SegmentSpec
-    path: TimedPath
+    spec: SegmentSpec | ServoSpec
+    path: TimedPath | None
+    """None for a servo (its setpoints are made as it goes)."""
     execution: Execution
     shell: SafetyShell
     tag: bytes
     trips_from: int
     logged: int = 0
     measured: MeasuredState | None = None
+    refused_reported_s: float = -math.inf
+
+    @property
+    def servo(self) -> ServoExecution | None:
+        ex = self.execution
+        return ex if isinstance(ex, ServoExecution) else None
 
 
 @dataclass
@@ -153,6 +172,35 @@ def validate_segment(spec: SegmentSpec, period_s: float) -> tuple[TimedPath | No
     return TimedPath(t, q, qd, period_s), ""
 
 
+def validate_servo(spec: ServoSpec) -> str:
+    """Why a servo spec is malformed (quantity, value, limit); empty when it is not."""
+    if not isinstance(spec.segment_id, str) or not _SEGMENT_ID.match(spec.segment_id):
+        return (
+            f"segment_id {spec.segment_id!r} must be 1-{SEGMENT_ID_MAX_CHARS} characters of "
+            "[A-Za-z0-9_.:-]"
+        )
+    for name, arr in (
+        ("q_target_rad", spec.q_target_rad),
+        ("qd_max_rad_s", spec.qd_max_rad_s),
+        ("qdd_max_rad_s2", spec.qdd_max_rad_s2),
+    ):
+        a = np.asarray(arr, dtype=np.float64)
+        if a.shape != (5,) or not np.all(np.isfinite(a)):
+            return f"servo {name} {a.tolist()} must be 5 finite values"
+        if name != "q_target_rad" and not np.all(a > 0):
+            return f"servo {name} {a.tolist()} must be > 0"
+    d = spec.deadman_s
+    if not (isinstance(d, int | float) and math.isfinite(d) and 0 < d <= SERVO_DEADMAN_MAX_S):
+        return f"servo deadman_s {d!r} s outside (0, {SERVO_DEADMAN_MAX_S:g}] s"
+    for name, v in (
+        ("settle_tolerance_rad", spec.settle_tolerance_rad),
+        ("settle_timeout_s", spec.settle_timeout_s),
+    ):
+        if not (math.isfinite(v) and v > 0):
+            return f"servo {name} {v!r} must be finite and > 0"
+    return ""
+
+
 def _drive_error(exc: Exception, what: str) -> ControlResult:
     node = exc.node_id if isinstance(exc, EnableTimeoutError) else None
     return ControlResult.refused(
@@ -185,6 +233,7 @@ class ControlCore:
             "SCHED_OTHER", 0, False, "default", "none", "not requested", 0.005
         )
         self._scenes: dict[str, _Scene] = {}
+        self._cmaps: dict[int, ConstraintMap] = {}
         self._lock = threading.RLock()
         self._segment: _Segment | None = None
         self._events: collections.deque[ControlEvent] = collections.deque()
@@ -462,7 +511,10 @@ class ControlCore:
         trip = shell.first_trip(seg.trips_from)
         tau: float | None = None
         q_stop: FloatArray | None = None
-        if res.stop_from_index is not None:
+        servo = seg.servo
+        if servo is not None:
+            q_stop = servo.stop_q_rad if res.stop_from_index is not None else None
+        elif res.stop_from_index is not None and seg.path is not None:
             try:
                 tau, q_stop = shell.stop_point(
                     seg.path, res.stop_from_index, np.asarray(seg.spec.qdd_max_rad_s2)
@@ -474,7 +526,7 @@ class ControlCore:
             res.reason,
             segment_id=seg.spec.segment_id,
             outcome=res.outcome,
-            summary=res.summary(seg.path.q_rad),
+            summary=res.summary(seg.execution.q),
             stop_from_index=res.stop_from_index,
             stop_tau_s=tau,
             stop_q_rad=q_stop,
@@ -502,7 +554,8 @@ class ControlCore:
             self._emit(EventKind.MONITOR_CHANGED, f"{why}: latched (the realignment's was)")
             return
         self._wait_at_rest(2.0)
-        rr = normal.reset(self.driver.read_state(), self.driver.drive_status(), self._now())
+        with self._lock:  # installed: the cycle steps it too
+            rr = normal.reset(self.driver.read_state(), self.driver.drive_status(), self._now())
         state = "reset" if rr.ok else f"latched: {rr.reason}"
         self._emit(EventKind.MONITOR_CHANGED, f"{why}: {state}")
 
@@ -617,8 +670,9 @@ class ControlCore:
                 f"{self._shell.limits.rest_velocity_rad_s:g} rad/s for {AT_REST_HOLD_S:.1f} s)",
                 "wait, then send reset",
             )
-        shell = self._shell
-        rr = shell.reset(self.driver.read_state(), self.driver.drive_status(), self._now())
+        with self._lock:  # the cycle steps the same monitor: never interleave (time order)
+            shell = self._shell
+            rr = shell.reset(self.driver.read_state(), self.driver.drive_status(), self._now())
         if not rr.ok:
             then = "send recover" if "pivot" in rr.reason else "clear the cause, then send reset"
             return ControlResult.refused(ResultCode.INPUTS_NOT_CLEAN, rr.reason, then)
@@ -747,6 +801,136 @@ class ControlCore:
             f"{(k - 1) * self.period_s:.2f} s at {1.0 / self.period_s:g} Hz"
         )
 
+    def start_servo(self, spec: ServoSpec) -> ControlResult:
+        """See :meth:`ArmControl.start_servo`."""
+        why = validate_servo(spec)
+        if why:
+            return ControlResult.refused(ResultCode.BAD_INPUT, why)
+        with self._lock:
+            running = self._segment
+            for sh in (self._shell, running.shell if running is not None else self._shell):
+                if sh.latch_pending:
+                    return self._latched_result(sh)
+            busy = self._busy()
+            if busy is not None:
+                return busy
+            shell = self._shell
+            if self.driver.lifecycle is not Lifecycle.ACTIVE:
+                return ControlResult.refused(
+                    ResultCode.NOT_ENABLED,
+                    f"drives not enabled (driver {self.driver.lifecycle.value})",
+                    "send enable, then reset",
+                )
+            if shell.realignment:
+                return ControlResult.refused(
+                    ResultCode.BAD_INPUT,
+                    "a servo cannot run under a realignment's monitor",
+                    "configure_monitor for the scene first",
+                )
+            m = self.driver.read_state()
+            if not m.ok:
+                return ControlResult.refused(
+                    ResultCode.START_MISMATCH,
+                    f"no valid measured state to start from ({m.reason})",
+                    "wait for feedback, then start again",
+                )
+            kin = shell.kin
+            q_meas = np.asarray(m.q_rad, dtype=np.float64)
+            cmap = self._constraint_map(kin)
+            q_from = (float(q_meas[0]), float(q_meas[1]), float(q_meas[2]))
+            on = cmap.full(q_from)
+            caps = servo_caps(spec, self.robot, shell.limits.tip_speed_max_mm_s)
+            for j in (3, 4):
+                # the first setpoint puts the wrist on the constraint in one step: at most
+                # half its velocity cap (the monitor checks that step against the measured)
+                tol = min(
+                    shell.limits.start_state_tolerance_rad,
+                    0.5 * caps.qd_wrist_rad_s[j - 3] * self.period_s,
+                )
+                off = abs(float(on[j] - q_meas[j]))
+                if off > tol:
+                    return ControlResult.refused(
+                        ResultCode.START_MISMATCH,
+                        f"measured {JOINT_NAMES[j]} {q_meas[j]:.5f} rad is {off:.5f} rad off "
+                        f"the pivot constraint's {on[j]:.5f} rad > {tol:.5f} rad (the "
+                        "servo's first setpoint puts it on the constraint in one step)",
+                        "send recover",
+                    )
+            chk = check_target(
+                cmap, self.robot, q_from, np.asarray(spec.q_target_rad), what="first target"
+            )
+            if chk.q3_rad is None:
+                near = chk.code is ResultCode.START_MISMATCH
+                then = "send a target nearer the arm" if near else ""
+                return ControlResult.refused(chk.code, chk.reason, then)
+            box: list[_Segment] = []
+            ex = ServoExecution(
+                self.driver,
+                shell,
+                cmap,
+                segment_id=spec.segment_id,
+                q_start3=q_from,
+                target3=chk.q3_rad,
+                caps=caps,
+                control_period_s=self.period_s,
+                deadman_s=float(spec.deadman_s),
+                t_start_s=self._now(),
+                max_s=SERVO_SESSION_MAX_S,
+                settle_tolerance_rad=spec.settle_tolerance_rad,
+                settle_timeout_s=spec.settle_timeout_s,
+                on_cycle=_measured_hook(box),
+            )
+            seg = _Segment(spec, None, ex, shell, spec.segment_id.encode("ascii"), shell.trip_count)
+            box.append(seg)
+            self._trips_seen = shell.trip_count
+            shell.begin_motion()
+            self._segment = seg
+        return ControlResult.success(
+            f"servo {spec.segment_id} accepted: deadman {spec.deadman_s:g} s, tip speed under "
+            f"{ex.caps.tip_mm_s:.1f} mm/s",
+            f"send servo_target at least every {spec.deadman_s:g} s",
+        )
+
+    def _constraint_map(self, kin: SaroaKinematics) -> ConstraintMap:
+        cm = self._cmaps.get(id(kin))
+        if cm is None or cm.kin is not kin:
+            cm = ConstraintMap(kin)
+            self._cmaps[id(kin)] = cm
+        return cm
+
+    def servo_target(self, segment_id: str, q_target_rad: FloatArray) -> ControlResult:
+        """See :meth:`ArmControl.servo_target`: the target replaces the running servo's at
+        its next cycle, or is dropped (a SERVO_TARGET_REFUSED event, at most one per
+        :data:`SERVO_REFUSAL_REPORT_S`). Takes no lock a cycle holds; never raises."""
+        seg = self._segment
+        servo = seg.servo if seg is not None else None
+        if seg is None or servo is None or seg.spec.segment_id != segment_id:
+            running = f"running: {seg.spec.segment_id}" if seg is not None else "none running"
+            return ControlResult.refused(
+                ResultCode.NOT_FOUND, f"no running servo {segment_id!r} ({running})"
+            )
+        try:
+            chk = check_target(servo.cmap, self.robot, servo.setpoint3, q_target_rad)
+        except (TypeError, ValueError) as exc:
+            chk = TargetCheck(None, ResultCode.BAD_INPUT, f"servo target: {exc!r}")
+        if chk.q3_rad is not None:
+            if servo.set_target(chk.q3_rad, self._now()):
+                return ControlResult.success(f"servo {segment_id} target taken")
+            return ControlResult.refused(
+                ResultCode.BUSY, f"servo {segment_id} is stopping", "start a new servo"
+            )
+        then = "send a target nearer the setpoint" if chk.code is ResultCode.START_MISMATCH else ""
+        res = ControlResult.refused(chk.code, chk.reason, then)
+        now = time.monotonic()
+        if now - seg.refused_reported_s >= SERVO_REFUSAL_REPORT_S:
+            seg.refused_reported_s = now
+            self._emit(
+                EventKind.SERVO_TARGET_REFUSED,
+                f"servo {segment_id}: target dropped: {res.reason}",
+                segment_id=segment_id,
+            )
+        return res
+
     def _find(self, segment_id: str) -> tuple[_Segment | None, ControlResult | None]:
         seg = self._segment
         if seg is None or seg.spec.segment_id != segment_id:
@@ -763,7 +947,13 @@ class ControlCore:
             if seg is None:
                 assert err is not None
                 return err
-            if seg.spec.realignment:
+            if seg.servo is not None:
+                return ControlResult.refused(
+                    ResultCode.BAD_INPUT,
+                    f"a servo cannot be paused ({segment_id})",
+                    "stop sending targets (its deadman ends it), or cancel it",
+                )
+            if isinstance(seg.spec, SegmentSpec) and seg.spec.realignment:
                 return ControlResult.refused(
                     ResultCode.BAD_INPUT, "a realignment cannot be paused", "cancel it"
                 )

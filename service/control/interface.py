@@ -85,6 +85,12 @@ __all__ = [
     "ORPHAN_EXIT_S",
     "ORPHAN_HOLD_S",
     "SEGMENT_ID_MAX_CHARS",
+    "SERVO_DEADMAN_MAX_S",
+    "SERVO_LIMIT_FRACTION",
+    "SERVO_SESSION_MAX_S",
+    "SERVO_TARGET_MAX_MM",
+    "SERVO_TARGET_MAX_RAD",
+    "SERVO_WRIST_TOLERANCE_RAD",
     "SIM_ORPHAN_EXIT_S",
     "SIM_ORPHAN_HOLD_S",
     "ArmControl",
@@ -99,6 +105,7 @@ __all__ = [
     "ResultCode",
     "SegmentSpec",
     "SegmentStatus",
+    "ServoSpec",
     "SimArmHandle",
     "TelemetryBatch",
 ]
@@ -129,6 +136,34 @@ COMMAND_TIMEOUT_S = 2.0
 SEGMENT_ID_MAX_CHARS = 32
 """Segment ids: 1 to 32 characters of ``[A-Za-z0-9_.:-]`` (they travel in every telemetry
 slot)."""
+
+
+SERVO_TARGET_MAX_MM = 20.0
+"""A servo target (the first, and every later one) must put the tip within this distance of
+the tip of the current setpoint (for the first: of the measured position, on the pivot
+constraint), mm. A target farther away is refused (``start_servo``: START_MISMATCH; a later
+``servo_target``: dropped, the previous target stays, a ``SERVO_TARGET_REFUSED`` event): the
+setpoints run along a straight line in joint space that nobody planned, so it must stay
+short. A stream of increments at the servo's own speed keeps the target within a
+millimetre or so of the setpoint; a stream faster than the servo may move (its tip speed is
+:data:`SERVO_LIMIT_FRACTION` of the monitor's limit) gains on it and is refused once
+ahead by this much: the sender must not run ahead of ``last_setpoint_rad``."""
+SERVO_TARGET_MAX_RAD = 0.35
+"""The same bound per joint (q1..q3), rad: near a singular configuration a short tip move
+can take a long joint move (in the bladder set-up 20 mm of tip travel already takes up to
+0.3 rad of q3: the tip is far nearer the port than the wrist is)."""
+SERVO_WRIST_TOLERANCE_RAD = 0.01
+"""A target's q4, q5 must be within this of the pivot constraint's f, g of its q1..q3 (the
+servo sends f, g themselves: the target's wrist is only checked)."""
+SERVO_LIMIT_FRACTION = 0.95
+"""The servo keeps its setpoints within this fraction of every limit the monitor checks per
+step (joint velocity and acceleration, of ``ServoSpec`` or the robot, whichever is lower;
+the monitor's tip speed), so that a servo never trips the monitor for rate by itself."""
+SERVO_DEADMAN_MAX_S = 1.0
+"""``ServoSpec.deadman_s`` is at most this (a longer deadman is no deadman)."""
+SERVO_SESSION_MAX_S = 120.0
+"""A servo segment ends by itself (as the deadman ends it, outcome ``succeeded``) after this
+long: its per-cycle log is bounded. A jog opens a new servo after each pause anyway."""
 
 
 class ResultCode(enum.Enum):
@@ -257,6 +292,39 @@ class SegmentSpec:
     control_period_s: float
     qd_rad_s: FloatArray | None = None
     realignment: bool = False
+    settle_tolerance_rad: float = 0.005
+    settle_timeout_s: float = 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class ServoSpec:
+    """A servo segment (``start_servo``, CRTK ``servo_cr``): the setpoint follows a stream of
+    targets at once, rate- and acceleration-limited, under the pivot constraint and the same
+    per-cycle monitor as a segment, until the deadman ends it.
+
+    ``segment_id``: as a segment's (unique; the telemetry's id). ``q_target_rad`` (5,): the
+    first target (q1..q3 are followed; q4, q5 must agree with the pivot constraint's f, g
+    within :data:`SERVO_WRIST_TOLERANCE_RAD`: every setpoint's q4, q5 are f, g of its q1..q3).
+    ``qd_max_rad_s`` / ``qdd_max_rad_s2`` (5,) > 0: the servo's joint velocity and
+    acceleration limits (the robot's limits bound them too; the q4, q5 entries bound the
+    wrist joints that follow); the tip speed stays under the monitor's limit as well.
+    ``deadman_s``: no ``servo_target`` for this long (at most :data:`SERVO_DEADMAN_MAX_S`)
+    decelerates to rest within the limits and ends the segment (``SEGMENT_ENDED``, outcome
+    ``succeeded``, the reason naming the deadman). ``settle_tolerance_rad`` /
+    ``settle_timeout_s``: as a segment's, after that stop.
+
+    How each cycle's setpoint is made (:mod:`service.control.servo`): q1..q3 move along the
+    straight joint-space line toward the latest target at the highest speed that keeps every
+    joint's velocity, the wrist's (through the constraint's Jacobian) and the tip's under
+    :data:`SERVO_LIMIT_FRACTION` of the limits and can still brake to the target; the change
+    of velocity per cycle stays within the accelerations, wrist included.
+    """
+
+    segment_id: str
+    q_target_rad: FloatArray
+    qd_max_rad_s: FloatArray
+    qdd_max_rad_s2: FloatArray
+    deadman_s: float = 0.1
     settle_tolerance_rad: float = 0.005
     settle_timeout_s: float = 1.0
 
@@ -396,6 +464,10 @@ class EventKind(enum.Enum):
     """No service took over within ``ORPHAN_HOLD_S``: quick stop commanded."""
     CONTROL_LOST = "control_lost"
     """Made by the client: the control process died or stopped answering (``reason``)."""
+    SERVO_TARGET_REFUSED = "servo_target_refused"
+    """A ``servo_target`` was dropped (``reason``: too far from the current setpoint, off
+    the constraint, outside the joint limits, or malformed); the previous target stays.
+    At most one per servo segment per second (``findings`` is empty)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -610,6 +682,30 @@ class ArmControl(ABC):
         (``SafetyLimits.start_state_tolerance_rad``) from the measured position on some
         joint (START_MISMATCH, naming the joint). Blocks for the transfer of ``q_rad``
         (about 1 ms per 10 000 rows) plus the round trip."""
+
+    @abstractmethod
+    def start_servo(self, spec: ServoSpec) -> ControlResult:
+        """Start a servo segment (see :class:`ServoSpec`) from the next SYNC on; returns once
+        it is accepted. Refused, with the reason and nothing sent, like ``start_segment``:
+        LATCHED (or a quick stop since), NOT_ENABLED, BUSY, BAD_INPUT (malformed spec, a
+        realignment monitor in place, a target outside the joint limits or off the pivot
+        constraint), START_MISMATCH (no valid measured state; the measured wrist farther
+        from the constraint's f, g of the measured q1..q3 than half a period at the wrist's
+        velocity cap, since the first setpoint puts it there in one step: send recover; the
+        first target farther than :data:`SERVO_TARGET_MAX_MM` of tip travel or
+        :data:`SERVO_TARGET_MAX_RAD` on a joint from the measured position). The setpoint
+        starts at the measured q1..q3 at rest. ``pause`` is refused for a servo (BAD_INPUT);
+        ``cancel`` and ``quick_stop`` work as for a segment. Blocks for the round trip."""
+
+    @abstractmethod
+    def servo_target(self, segment_id: str, q_target_rad: FloatArray) -> ControlResult:
+        """The servo's next target (5,) rad (q4, q5 as in :class:`ServoSpec`); it replaces the
+        previous one at the next cycle and restarts the deadman. Never blocks long: one
+        datagram, like the quick stop's (ok once handed to the kernel). NOT_FOUND (nothing
+        sent) when ``segment_id`` is not the servo this object started and still runs (as
+        far as the events tell); BAD_INPUT for a malformed target. A target the control
+        process cannot take (too far: :data:`SERVO_TARGET_MAX_MM`) is dropped there and
+        reported by a ``SERVO_TARGET_REFUSED`` event."""
 
     @abstractmethod
     def pause(self, segment_id: str) -> ControlResult:

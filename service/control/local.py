@@ -39,6 +39,7 @@ from service.control.interface import (
     RealtimeStatus,
     ResultCode,
     SegmentSpec,
+    ServoSpec,
     SimArmHandle,
     TelemetryBatch,
 )
@@ -237,6 +238,23 @@ class InProcessArmControl(ArmControl):
             raise TypeError(f"start_segment takes a SegmentSpec, not {type(spec).__name__}")
         core = self._need()
         return core if isinstance(core, ControlResult) else core.start_segment(spec)
+
+    def start_servo(self, spec: ServoSpec) -> ControlResult:
+        if not isinstance(spec, ServoSpec):
+            raise TypeError(f"start_servo takes a ServoSpec, not {type(spec).__name__}")
+        core = self._need()
+        return core if isinstance(core, ControlResult) else core.start_servo(spec)
+
+    def servo_target(self, segment_id: str, q_target_rad: FloatArray) -> ControlResult:
+        core = self._need()
+        if isinstance(core, ControlResult):
+            return core
+        q = np.asarray(q_target_rad, dtype=np.float64)
+        if q.shape != (5,) or not np.all(np.isfinite(q)):
+            return ControlResult.refused(
+                ResultCode.BAD_INPUT, f"servo target must be 5 finite values (rad), got {q!r}"
+            )
+        return core.servo_target(str(segment_id), q)
 
     def pause(self, segment_id: str) -> ControlResult:
         core = self._need()

@@ -10,6 +10,10 @@ service's user reaches them.
 
 Quick stops travel as one datagram (``QUICK_STOP_PREFIX`` + UTF-8 reason) to the control
 process's datagram socket, whatever the body: any datagram there is a quick stop.
+
+Servo targets travel as one datagram each to a second datagram socket (``servo.sock``):
+``SERVO_PREFIX``, one byte (the segment id's length), the id (ASCII), five little-endian
+float64 (the target, rad): :func:`encode_servo_target`. Anything else there is dropped.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from service.control.interface import (
     RealtimeStatus,
     SegmentSpec,
     SegmentStatus,
+    ServoSpec,
 )
 from service.streamer import Outcome
 
@@ -42,7 +47,10 @@ MAX_JSON_BYTES = 1 << 20
 MAX_BLOB_BYTES = 64 << 20
 """A segment of 1.6 million rows (an hour at 500 Hz) fits."""
 QUICK_STOP_PREFIX = b"QS:"
-PROTOCOL_VERSION = 1
+SERVO_PREFIX = b"SV:"
+_SERVO_Q = struct.Struct("<5d")
+PROTOCOL_VERSION = 2
+"""2: ``start_servo`` and the servo datagram."""
 
 
 class ProtocolError(Exception):
@@ -162,6 +170,60 @@ def segment_from_msg(h: dict[str, Any], arrays: dict[str, FloatArray]) -> Segmen
         settle_tolerance_rad=float(h.get("settle_tolerance_rad", 0.005)),
         settle_timeout_s=float(h.get("settle_timeout_s", 1.0)),
     )
+
+
+def servo_to_msg(spec: ServoSpec) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    arrays = {
+        "q_target_rad": np.asarray(spec.q_target_rad, dtype=np.float64),
+        "qd_max_rad_s": np.asarray(spec.qd_max_rad_s, dtype=np.float64),
+        "qdd_max_rad_s2": np.asarray(spec.qdd_max_rad_s2, dtype=np.float64),
+    }
+    header = {
+        "segment_id": spec.segment_id,
+        "deadman_s": float(spec.deadman_s),
+        "settle_tolerance_rad": spec.settle_tolerance_rad,
+        "settle_timeout_s": spec.settle_timeout_s,
+    }
+    return header, arrays
+
+
+def servo_from_msg(h: dict[str, Any], arrays: dict[str, FloatArray]) -> ServoSpec:
+    """``KeyError``/``TypeError``/``ValueError`` for a malformed one."""
+    return ServoSpec(
+        segment_id=str(h["segment_id"]),
+        q_target_rad=arrays["q_target_rad"],
+        qd_max_rad_s=arrays["qd_max_rad_s"],
+        qdd_max_rad_s2=arrays["qdd_max_rad_s2"],
+        deadman_s=float(h["deadman_s"]),
+        settle_tolerance_rad=float(h.get("settle_tolerance_rad", 0.005)),
+        settle_timeout_s=float(h.get("settle_timeout_s", 1.0)),
+    )
+
+
+def encode_servo_target(segment_id: str, q_target_rad: FloatArray) -> bytes:
+    """One servo-target datagram (``ValueError`` for an id that is not 1-255 ASCII bytes or
+    a target that is not 5 values)."""
+    sid = segment_id.encode("ascii")
+    q = np.asarray(q_target_rad, dtype=np.float64).reshape(-1)
+    if not 1 <= len(sid) <= 255 or q.shape != (5,):
+        raise ValueError(f"servo target for {segment_id!r} of shape {q.shape}")
+    return SERVO_PREFIX + bytes([len(sid)]) + sid + _SERVO_Q.pack(*(float(v) for v in q))
+
+
+def decode_servo_target(data: bytes) -> tuple[str, FloatArray]:
+    """The segment id and target (5,) of a servo datagram; ``ProtocolError`` otherwise."""
+    p = len(SERVO_PREFIX)
+    if not data.startswith(SERVO_PREFIX) or len(data) < p + 1:
+        raise ProtocolError("not a servo-target datagram")
+    n = data[p]
+    if len(data) != p + 1 + n + _SERVO_Q.size or n == 0:
+        raise ProtocolError(f"servo-target datagram of {len(data)} bytes for an id of {n}")
+    try:
+        sid = data[p + 1 : p + 1 + n].decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError("servo-target id is not ASCII") from exc
+    q = np.asarray(_SERVO_Q.unpack_from(data, p + 1 + n), dtype=np.float64)
+    return sid, q
 
 
 def _clean(x: Any) -> Any:

@@ -10,6 +10,8 @@ and serves the link in ``DIR/control/``:
 * ``qs.sock`` (Unix datagram): every datagram is a quick stop, handled at once on a thread
   of its own; the command thread handles any that wait before each command (so a quick stop
   sent before a ``start_segment`` is always applied first).
+* ``servo.sock`` (Unix datagram): servo targets (:func:`.protocol.encode_servo_target`),
+  handled on a thread of their own (they never wait behind a command).
 * the directory is :func:`control_dir` of the service's ``run_dir`` (under ``/dev/shm``);
 * ``control.lock``: ``flock``ed while the process lives (one control process per directory);
   ``control.json``: its pid, the ring's path and the period, for a service that restarts.
@@ -49,6 +51,7 @@ LOG = logging.getLogger("saroa.control")
 CONTROL_DIR = "control"
 CMD_SOCKET = "cmd.sock"
 QS_SOCKET = "qs.sock"
+SERVO_SOCKET = "servo.sock"
 LOCK_FILE = "control.lock"
 INFO_FILE = "control.json"
 BUS_DIR = "bus"
@@ -154,9 +157,16 @@ class LinkServer:
         self._ever_attached = False
         self._lock = threading.Lock()
         self._qs_lock = threading.Lock()
+        self.servo_dropped = 0
+        """Servo datagrams that were malformed or for no running servo."""
         self.cmd = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self.qs = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        for s, name in ((self.cmd, CMD_SOCKET), (self.qs, QS_SOCKET)):
+        self.servo = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        for s, name in (
+            (self.cmd, CMD_SOCKET),
+            (self.qs, QS_SOCKET),
+            (self.servo, SERVO_SOCKET),
+        ):
             p = cdir / name
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
@@ -164,6 +174,7 @@ class LinkServer:
             os.chmod(p, 0o600)
         self.cmd.listen(8)
         self.qs.setblocking(False)
+        self.servo.setblocking(False)
 
     # ------------------------------------------------------------------ quick stops
     def _handle_quick_stops(self) -> int:
@@ -194,6 +205,32 @@ class LinkServer:
                 return
             if ready:
                 self._handle_quick_stops()
+
+    # ------------------------------------------------------------------ servo targets
+    def _handle_servo_targets(self) -> None:
+        """Hand every servo datagram waiting to the core (the latest wins at the next
+        cycle); malformed ones and ones for no running servo are counted and dropped."""
+        while True:
+            try:
+                data = self.servo.recv(512)
+            except OSError:  # nothing waiting, or the socket closed
+                return
+            try:
+                sid, q = self.protocol.decode_servo_target(data)
+            except self.protocol.ProtocolError:
+                self.servo_dropped += 1
+                continue
+            if not self.core.servo_target(sid, q).ok:
+                self.servo_dropped += 1
+
+    def _servo_loop(self) -> None:
+        while not self.stop.is_set():
+            try:
+                ready, _, _ = select.select([self.servo], [], [], 0.2)
+            except (OSError, ValueError):
+                return
+            if ready:
+                self._handle_servo_targets()
 
     # ------------------------------------------------------------------ sessions
     def _link_alive(self) -> bool:
@@ -373,6 +410,8 @@ class LinkServer:
                 res = self.core.configure_monitor(p.monitor_from_json(h["spec"]))
             elif op == "start_segment":
                 res = self.core.start_segment(p.segment_from_msg(h, arrays))
+            elif op == "start_servo":
+                res = self.core.start_servo(p.servo_from_msg(h, arrays))
             elif op == "pause":
                 res = self.core.pause(str(h["segment_id"]))
             elif op == "cancel":
@@ -407,6 +446,7 @@ class LinkServer:
         for target, name in (
             (self._qs_loop, "saroa-ctl-qs"),
             (self._watchdog_loop, "saroa-ctl-watch"),
+            (self._servo_loop, "saroa-ctl-servo"),
         ):
             threading.Thread(target=target, name=name, daemon=True).start()
         last_gc = time.monotonic()
@@ -421,12 +461,12 @@ class LinkServer:
         return self.exit_code
 
     def close(self) -> None:
-        for s in (self.cmd, self.qs):
+        for s in (self.cmd, self.qs, self.servo):
             with contextlib.suppress(OSError):
                 s.close()
         with self._lock:
             self._drop_session_locked()
-        for name in (CMD_SOCKET, QS_SOCKET):
+        for name in (CMD_SOCKET, QS_SOCKET, SERVO_SOCKET):
             with contextlib.suppress(OSError):
                 (self.cdir / name).unlink()
 
