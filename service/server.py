@@ -75,6 +75,7 @@ from service.control.interface import (
     EventKind,
     MonitorSpec,
     SegmentSpec,
+    ServoSpec,
     TelemetryBatch,
 )
 from service.journal import Journal, interrupted_operations, recording_status
@@ -88,7 +89,6 @@ from service.zenoh_edge import open_service_session
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger("saroa.service")
-ServoSpec: Any = None  # TEMP-SERVO
 
 # A valid resting configuration for the simulated arm when the service starts (the bladder
 # scene's default start, reachable within all limits); a real arm reports its own.
