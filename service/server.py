@@ -89,6 +89,9 @@ from service.zenoh_edge import open_service_session
 
 FloatArray = NDArray[np.float64]
 LOG = logging.getLogger("saroa.service")
+PLAN_TIMEOUT_S = 120.0
+"""A plan (or an execute's plan) that the planning process has not answered by then is
+answered ``planning_timeout``; the planning process goes on and its roadmap stays cached."""
 
 # A valid resting configuration for the simulated arm when the service starts (the bladder
 # scene's default start, reachable within all limits); a real arm reports its own.
@@ -353,6 +356,7 @@ class SaroaService:
             max_bus_load=s.bus.max_bus_load,
             robot_file=str(s.robot_file) if s.robot_file else None,
             driver_options={"feedback_timeout_s": s.bus.feedback_timeout_s},
+            realtime=s.realtime,
         )
 
     def stop(self, reason: str = "shutdown") -> None:
@@ -1095,7 +1099,8 @@ class SaroaService:
                 )
         st = self._wait_at_rest(AT_REST_WAIT_S)
         if not (st.alive and st.feedback_ok):
-            raise StateStale(f"recover: no valid measured state ({st.feedback_reason})")
+            why = st.feedback_reason if st.alive else st.reason
+            raise StateStale(f"recover: no valid measured state ({why})")
         scene = self._monitor_scene_name(st)
         ctx = self._context(scene)
         q0 = np.asarray(st.measured_q_rad, dtype=np.float64)
@@ -1335,7 +1340,18 @@ class SaroaService:
             tip_speed_max_mm_s=self.settings.tip_speed_max_mm_s,
         )
         assert self.worker is not None
-        out = self.worker.submit(job).result(timeout=120.0)
+        t0 = time.monotonic()
+        try:
+            out = self.worker.submit(job).result(timeout=PLAN_TIMEOUT_S)
+        except TimeoutError:  # concurrent.futures' TimeoutError is the builtin one (3.11)
+            return None, api.PlanResponse(
+                status="planning_timeout",
+                reason=f"the planning process did not answer within {PLAN_TIMEOUT_S:.0f} s "
+                "(a first roadmap build on a starved machine); nothing was executed: plan again",
+                planner=req.planner,
+                scene=req.scene,
+                planning_time_s=time.monotonic() - t0,
+            )
         res, traj = out.result, out.trajectory
         base = dict(planner=req.planner, scene=req.scene, planning_time_s=out.planning_time_s)
         if not res.ok:

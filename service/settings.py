@@ -212,6 +212,12 @@ class ServiceSettings(BaseSettings):
     )
     bus: BusSettings = Field(default_factory=BusSettings)
     rate_hz: float = Field(250.0, gt=0.0, le=1000.0, description="control rate, Hz")
+    realtime: bool = Field(
+        True,
+        description="run the control process at SCHED_FIFO with mlockall where the OS allows "
+        "it (the fallback is reported in state.realtime); false runs it at the service's own "
+        "priority: a one-CPU test guest whose simulated drives share that CPU",
+    )
     robot_file: Path | None = Field(None, description="robot TOML; the packaged Saroa arm if unset")
     scene_files: dict[str, Path] = Field(
         default_factory=dict,

@@ -223,18 +223,6 @@ def test_settings_errors_name_the_field_and_the_reason(
         assert n in lines[0], lines[0]
 
 
-HOST_STALL = [
-    r"No SDO response",
-    r"heartbeat lost",
-    r"feedback age [\d.]+ s > ",
-    r"feedback [\d.]+ ms old > ",
-    r"control cycle [\d.]+ ms late > ",
-    r"0x8100",
-    r"0x8130",
-]
-
-
-@pytest.mark.flaky(reruns=2, only_rerun=HOST_STALL)
 def test_run_exits_nonzero_when_stopped_by_safety() -> None:
     """Today ``saroa run`` exited 0 when the safety monitor stopped the motion."""
     code, out, _ = _run("run", "--inject", "pivot-drift", "--inject-at", "0.5", "--json")
@@ -342,7 +330,6 @@ def test_second_serve_on_the_same_data_folder_exits_1_at_once(tmp_path: Path) ->
     assert first.proc.returncode in (0, 1)  # 1: the stop outran its deadline (see serve_main)
 
 
-@pytest.mark.flaky(reruns=1, only_rerun=HOST_STALL)
 @pytest.mark.parametrize("phase", ["start-up", "first roadmap build", "idle", "moving"])
 def test_sigterm_exits_within_bound_in_every_phase(tmp_path: Path, phase: str) -> None:
     """Today SIGTERM took up to 47 s (start-up and a first roadmap build ignored it)."""

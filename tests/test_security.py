@@ -36,18 +36,6 @@ from service.server import SaroaService
 from service.settings import load_settings
 from service.zenoh_edge import open_session
 
-HOST_STALL = [
-    r"No SDO response",
-    r"heartbeat lost",
-    r"control cycle [\d.]+ ms late > ",
-    r"feedback [\d.]+ ms old > ",
-    r"feedback age [\d.]+ s > ",
-    r"feedback stale \(",
-    r"0x8100",
-    r"0x8130",
-]
-pytestmark = pytest.mark.flaky(reruns=1, only_rerun=HOST_STALL)
-
 PREFIX = "saroa/arm1"
 NEAR = (800.0, 30.0, -370.0)
 FAR = (700.0, 87.0, -400.0)  # the bladder default goal: a 10 s move

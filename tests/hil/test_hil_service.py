@@ -55,6 +55,9 @@ rate_hz = {RATE_HZ}.0
 recordings_dir = "rec"
 journal_path = "journal.jsonl"
 record = false
+# one CPU: a SCHED_FIFO control process would starve the simulated drives beside it (real
+# drives have processors of their own); the control process runs at serve's nice -5
+realtime = false
 
 [bus]
 interface = "socketcan"
@@ -92,6 +95,13 @@ out["enable"] = c.command("enable").model_dump()
 out["reset"] = c.command("reset").model_dump()
 req = api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm={GOAL_TIP_MM!r})))
 timing = re.compile({TIMING_STOPS.pattern!r})
+# as an operator plans before executing: the first plan builds the scene's roadmap, which
+# takes minutes in this guest at the planning process's nice 19; the execute's plan is cached
+for _ in range(2):
+    p0 = c.plan(req.plan)
+    out["plan0"] = p0.model_dump(exclude={{"metrics"}})
+    if p0.status != "planning_timeout":
+        break
 out["attempts"] = []
 for attempt in range(ATTEMPTS):
     try:
@@ -138,6 +148,7 @@ hil_wait client
 hil_kill serve TERM
 hil_wait serve
 cp "$WORK/journal.jsonl" "$OUT/journal.jsonl" 2>/dev/null || true
+cat /dev/shm/saroa-ctl-*/control.log > "$OUT/control.log" 2>/dev/null || true
 hil_kill sim TERM
 hil_wait sim
 """
@@ -153,7 +164,7 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
     q0 = kin.ik_one(np.asarray(HOME_TIP_MM))
     env = {"Q0": ",".join(repr(float(v)) for v in q0), "SIM_READY": SIM_READY}
     files = {"saroa.toml": CONFIG, "client.py": CLIENT_PY}
-    result = uml.run(SCRIPT, env=env, files=files, timeout_s=240)
+    result = uml.run(SCRIPT, env=env, files=files, timeout_s=420)
     print(
         f"[service] backend={result.backend} boot={result.boot_s:.2f}s "
         f"script={result.script_s:.2f}s total={result.duration_s:.2f}s"
