@@ -81,7 +81,7 @@ out = {{}}
 t_end = time.monotonic() + 120
 while True:
     try:
-        c = SaroaClient("tcp/127.0.0.1:{PORT}", timeout_s=120.0)
+        c = SaroaClient("tcp/127.0.0.1:{PORT}", timeout_s=150.0)
         if c.alive():
             break
         c.close()
@@ -98,7 +98,11 @@ timing = re.compile({TIMING_STOPS.pattern!r})
 # as an operator plans before executing: the first plan builds the scene's roadmap, which
 # takes minutes in this guest at the planning process's nice 19; the execute's plan is cached
 for _ in range(2):
-    p0 = c.plan(req.plan)
+    try:
+        p0 = c.plan(req.plan)
+    except ServiceError as exc:
+        out["plan0"] = {{"status": exc.error, "reason": exc.message}}
+        continue
     out["plan0"] = p0.model_dump(exclude={{"metrics"}})
     if p0.status != "planning_timeout":
         break
