@@ -196,8 +196,16 @@ class SaroaClient:
         on_progress: Callable[[api.OperationUpdate], None] | None = None,
         timeout_s: float = 60.0,
     ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
-        """``recover`` and follow its operation to the final update."""
-        return self._follow(self.recover, on_progress, timeout_s)
+        """``recover`` and follow its operation to the final update, then wait (up to 10 s)
+        for the reset that follows a successful realignment: the realignment's final is
+        published when its motion ends, before the monitor's reset has answered, and an
+        execute sent in between is answered busy."""
+        resp, final = self._follow(self.recover, on_progress, timeout_s)
+        if final is not None and final.result == "succeeded":
+            t_end = time.monotonic() + 10.0
+            while self.state().operating_state == "BUSY" and time.monotonic() < t_end:
+                time.sleep(0.02)
+        return resp, final
 
     def motion(self, name: str, req: BaseModel) -> api.ExecuteResponse:
         """A CRTK motion (``move_jp``, ``move_jr``, ``move_cp``, ``move_cr``, ``insert``,

@@ -26,7 +26,15 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    field_validator,
+)
 
 from planning.kinematics import SaroaKinematics, UnreachableError
 from planning.scene import Scene
@@ -56,7 +64,9 @@ SceneName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z
 
 
 class _Motion(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+    # numbers and booleans are strict by type (StrictFloat | StrictInt, StrictBool): a model-wide
+    # strict would refuse a JSON array for a tuple once the body is parsed to Python first
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     scene: SceneName | None = Field(
         None, description="the scene the arm is docked for (default: the service's)"
@@ -109,14 +119,23 @@ class HomeRequest(_Motion):
 class ServoCrRequest(BaseModel):
     """``servo_cr``: a small tip increment (mm, patient frame), executed at once."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+    # numbers and booleans are strict by type (StrictFloat | StrictInt, StrictBool): a model-wide
+    # strict would refuse a JSON array for a tuple once the body is parsed to Python first
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    delta_mm: tuple[
-        Annotated[Number, Field(ge=-SERVO_STEP_MAX_MM, le=SERVO_STEP_MAX_MM, allow_inf_nan=False)],
-        Annotated[Number, Field(ge=-SERVO_STEP_MAX_MM, le=SERVO_STEP_MAX_MM, allow_inf_nan=False)],
-        Annotated[Number, Field(ge=-SERVO_STEP_MAX_MM, le=SERVO_STEP_MAX_MM, allow_inf_nan=False)],
-    ]
+    delta_mm: Point3
     speed_scaling: Scaling = Field(1.0, description="of the servo's rate limits, (0, 1]")
+
+    @field_validator("delta_mm")
+    @classmethod
+    def _small(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        worst = max(abs(float(c)) for c in v)
+        if worst > SERVO_STEP_MAX_MM:
+            raise ValueError(
+                f"increment component {worst:g} mm > {SERVO_STEP_MAX_MM:.1f} mm per servo_cr "
+                "(send smaller steps more often, or plan the motion: move_cr)"
+            )
+        return v
 
 
 MOTIONS: dict[str, type[BaseModel]] = {

@@ -162,6 +162,10 @@ class Life:
             return OperatingState.FAULT
         if self.arm in (Arm.DISABLED, Arm.ENABLING):
             return OperatingState.DISABLED
+        if self.arm in (Arm.RESETTING, Arm.DISABLING):
+            # a reset (also the one that ends a recover) or a disable in progress: motions
+            # are answered busy meanwhile, so the state says so
+            return OperatingState.BUSY
         op = self.op
         if op is None or op.phase is OpPhase.PREPARING:
             return OperatingState.ENABLED

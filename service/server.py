@@ -721,6 +721,18 @@ class SaroaService:
         if r.error is not None:
             self._answer(r.rid, error=(r.error, r.reason))
             return
+        pending = self._pending.get(r.rid)
+        if r.kind == "execute" and pending is not None and pending.kind == "servo_cr":
+            # the increment that opens a servo operation is acknowledged like every later one
+            # (servo_cr answers CommandResponse); its reason names the operation
+            why = f"{r.reason}: operation {r.op_id}" if r.ok and r.op_id else r.reason
+            self._answer(
+                r.rid,
+                api.CommandResponse(
+                    ok=r.ok, reason=why, operating_state=self.life.operating_state.value
+                ),
+            )
+            return
         if r.kind == "execute":
             plan = self._responses.pop(f"rid:{r.rid}", None)
             self._answer(

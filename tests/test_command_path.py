@@ -220,7 +220,9 @@ def _tiny_fs(where: Path, size: str) -> Iterator[Path]:
 def _fill(d: Path) -> Path:
     """Fill a file system with one file until ENOSPC; returns the file (remove it to free)."""
     f = d / "filler"
-    with f.open("wb") as fh, contextlib.suppress(OSError):
+    # unbuffered, and the suppress outside the file: closing a buffered file on a full disk
+    # raises ENOSPC once more
+    with contextlib.suppress(OSError), f.open("wb", buffering=0) as fh:
         while True:
             fh.write(b"\0" * 4096)
             fh.flush()

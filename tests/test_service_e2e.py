@@ -323,7 +323,7 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     # at the plan's goal, by the simulated arm's own account
     assert accepted and accepted[0].plan is not None
     goal_q = accepted[0].plan.path[-1].joints_rad
-    np.testing.assert_allclose(sim(svc).true_q_rad, goal_q, atol=0.01)
+    np.testing.assert_allclose(sim(svc).true_q_rad(), goal_q, atol=0.01)
     records = read_journal(svc.settings.journal_path).records
     mine = [r for r in records if r.get("operation_id") == op_id]
     kinds = [r["type"] for r in mine]
