@@ -284,9 +284,17 @@ def schema() -> None:
 def replay(
     file: Annotated[Path, typer.Argument(help="an operation's .rrd recording")],
     check: Annotated[bool, typer.Option("--check", help="verify and summarise only")] = False,
+    web: Annotated[
+        bool,
+        typer.Option(
+            "--web",
+            help="serve rerun's web viewer on 127.0.0.1 (headless hosts) and print its URL; "
+            "Ctrl-C or SIGTERM stops it",
+        ),
+    ] = False,
 ) -> None:
-    """Open a recording in the rerun viewer, or check that it loads."""
-    from service.recording import check_recording, open_viewer
+    """Open a recording in the rerun viewer, serve it to a browser, or check that it loads."""
+    from service.recording import CYCLE_ENTITY, check_recording, open_viewer, serve_web
 
     if not file.exists():
         fail(f"recording {file} does not exist")
@@ -295,15 +303,44 @@ def replay(
         typer.echo(f"{summary.status.value}: {summary.reason}")
         typer.echo(
             f"chunks {summary.n_chunks}, rows {summary.n_rows}, "
-            f"entities {len(summary.entity_paths)}"
+            f"entities {len(summary.entity_paths)}, "
+            f"cycles {summary.rows_per_entity.get(CYCLE_ENTITY, 0)}"
+        )
+        typer.echo(
+            "blueprint: "
+            + (", ".join(summary.blueprint_views) if summary.has_blueprint else "none")
         )
         for path in summary.entity_paths:
             typer.echo(f"  {path}")
         if not summary.ok:
             raise typer.Exit(1)
         return
+    if web:
+        _serve_replay(file, serve_web)
+        return
     proc = open_viewer(file)
     raise typer.Exit(proc.wait())
+
+
+def _serve_replay(file: Path, serve_web: Any) -> None:
+    """``replay --web``: serve until SIGINT/SIGTERM (exit 0) or until rerun exits (its code)."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        server = serve_web(file)
+    except (OSError, RuntimeError) as exc:
+        fail(str(exc), 1)
+    with server:
+        typer.echo(f"rerun web viewer on {server.http_addr} (loopback only): open")
+        typer.echo(f"  {server.url}")
+        typer.echo("  (add &renderer=webgl for a browser without WebGPU; Ctrl-C stops)")
+        while not stop.wait(0.2):
+            if server.process.poll() is not None:
+                fail(f"rerun --serve-web exited with code {server.process.returncode}", 1)
 
 
 def _client(connect: str, prefix: str) -> Any:

@@ -2,7 +2,8 @@
 
 It starts the service in this process (simulated arm on the virtual bus, zenoh peer on a
 loopback endpoint, multicast off), connects a client, enables and resets the arm, sends one
-plan-and-execute for the bladder scene, follows it to the end, writes the figures and
+plan-and-execute for the bladder scene, follows it to the end, writes the paper-style figures
+and the execution report (planned vs measured, read back from the operation's recording) and
 prints a summary with the recording's path.
 """
 
@@ -49,6 +50,9 @@ class DemoSummary:
         out.append(f"journal: {d.get('journal')}")
         for p in d.get("figures", []):
             out.append(f"figure: {p}")
+        for key in ("figures_error", "execution_report_error"):
+            if d.get(key):
+                out.append(f"{key.replace('_', ' ')}: {d[key]}")
         out.append(f"demo took {d.get('demo_s', 0.0):.1f} s")
         return out
 
@@ -108,15 +112,26 @@ def run_demo(out_dir: Path, listen: str = "tcp/127.0.0.1:7447") -> DemoSummary:
         }
     finally:
         svc.stop("demo finished")
-    try:
-        from service.planning_job import PlanningContext
-        from service.plots import write_figures
+    from service.planning_job import PlanningContext
+    from service.plots import write_execution_report, write_figures
 
-        ctx = PlanningContext.open("bladder")
-        d = ctx.scene.export()
-        figs = write_figures(ctx, np.asarray(d["default_start_mm"], float), goal, out_dir, 0)
-        data["figures"] = [str(p) for p in figs]
+    ctx = PlanningContext.open("bladder")
+    d = ctx.scene.export()
+    start = np.asarray(d["default_start_mm"], float)
+    figures: list[str] = []
+    try:
+        figures += [str(p) for p in write_figures(ctx, start, goal, out_dir, 0)]
     except Exception as exc:  # the figures are a bonus; the demo's result stands
         data["figures_error"] = repr(exc)
+    recording = data.get("recording")
+    if recording:
+        try:
+            report = write_execution_report(Path(recording), ctx, start, goal, out_dir)
+            figures.append(str(report))
+        except Exception as exc:
+            data["execution_report_error"] = repr(exc)
+    else:
+        data["execution_report_error"] = "the operation has no recording"
+    data["figures"] = figures
     data["demo_s"] = time.monotonic() - t0
     return DemoSummary(final.result == "succeeded", data)

@@ -1,160 +1,422 @@
-"""The rerun recording of an operation: a full bladder recording checked with the rerun CLI,
-unique file names, best-effort failure, and the icosphere."""
+"""The rerun recording of an operation: a simulated operation (real plan and TOPPRA timing,
+a simulated arm, an emergency stop) recorded as the service's telemetry thread records it,
+read back with rerun's CLI and Python reader; the blueprint, one row per control cycle, the
+post-stop rows, both timelines, the arm's kinematics, best-effort failure and its report,
+and the web viewer on loopback."""
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import re
+import signal
+import subprocess
 import sys
+import textwrap
 import time
 from datetime import datetime, tzinfo
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning.cspace import map_boundary
 from planning.kinematics import SaroaKinematics
-from planning.planner import PlanResult, make_planner
+from planning.planner import make_planner
 from planning.robot import load_robot
-from planning.scene import AnalyticScene, load_builtin_scene
-from service import recording
+from planning.scene import load_builtin_scene
 from service.recording import (
+    CYCLE_ENTITY,
+    MONOTONIC_TIMELINE,
+    TIMELINE,
+    VIEW_NAMES,
     OperationRecorder,
+    RecordingState,
     RecordingStatus,
+    arm_poses,
     check_recording,
     ellipsoid_mesh,
+    ellipsoid_wireframe,
+    footer_state,
     icosphere,
     open_viewer,
-    parse_count,
-    parse_stats,
+    read_events,
+    read_series,
     rerun_cli,
+    serve_web,
 )
+from service.recording import recorder as recorder_module
+from service.recording import viewer as viewer_module
+from service.recording.layout import CLEARANCE_PERIOD_S
+from service.recording.sample import POST_STOP_S, SampleOperation, record_sample_operation
 
-CYCLE_PERIOD_S = 0.002  # 500 Hz streaming loop
+STARTED_S = 1000.0  # the sample's operation start on the monotonic clock
 
 
 @pytest.fixture(scope="module")
-def bladder_plan() -> tuple[AnalyticScene, SaroaKinematics, object, PlanResult]:
+def estop(tmp_path_factory: pytest.TempPathFactory) -> SampleOperation:
+    """A bladder move stopped by an emergency stop at 60 % of its trajectory, 250 Hz."""
+    return record_sample_operation(
+        tmp_path_factory.mktemp("estop"), stop_at=0.6, started_s=STARTED_S
+    )
+
+
+@pytest.fixture(scope="module")
+def estop_summary(estop: SampleOperation):
+    return check_recording(estop.path)
+
+
+def _kin(scene: str = "bladder") -> SaroaKinematics:
+    return SaroaKinematics(load_robot(), load_builtin_scene(scene).setup)
+
+
+# --------------------------------------------------------------------------- the recording
+def test_the_recording_is_complete_and_carries_the_blueprint_in_a_fixed_order(
+    estop: SampleOperation, estop_summary
+) -> None:
+    # failed before: the old recorder sent no blueprint (rerun's default grid)
+    assert estop.report.state is RecordingState.OK, estop.report.reason
+    assert estop_summary.ok, estop_summary.reason
+    assert estop_summary.blueprint_views == VIEW_NAMES
+    assert VIEW_NAMES[:3] == ("patient (mm)", "arm (mm)", "joint space q1-q3 (rad)")
+    with OperationRecorder(estop.path.parent, "again", strict=True) as other:
+        other.log_operating_state(0.0, "idle", "nothing else")
+    assert check_recording(other.path).blueprint_views == VIEW_NAMES  # stable between files
+
+
+def test_every_control_cycle_is_one_row_of_the_forceps_and_the_arm(
+    estop: SampleOperation, estop_summary
+) -> None:
+    # failed before: no forceps and no arm at all, and every 5th cycle of the time series
+    n = estop.t_s.shape[0]
+    rows = estop_summary.rows_per_entity
+    for entity in (
+        CYCLE_ENTITY,
+        "patient/forceps/tip",
+        "patient/tip_trail",
+        "patient/pivot_error",
+        "patient/arm/links",
+        "patient/arm/joints",
+        "joint_space/measured",
+        "cycle/pivot_error_mm",
+        "cycle/tracking_error_rad",
+        "joints/q1",
+        "joints/q5",
+    ):
+        assert rows[entity] == n, entity
+    assert estop.report.n_cycles == n
+    forceps = read_series(estop.path, [CYCLE_ENTITY], component="LineStrips3D:strips")[CYCLE_ENTITY]
+    assert np.allclose(forceps.t_s, estop.t_s - STARTED_S)
+    poses = arm_poses(_kin(), estop.measured_rad)
+    assert np.allclose(forceps.values, poses.wrist_mm, atol=1e-3)  # the strip starts at j5
+
+
+def test_rows_continue_after_the_emergency_stop_with_the_pivot_error_it_left(
+    estop: SampleOperation,
+) -> None:
+    # failed before: recording stopped at the stop; the error a quick stop leaves never appeared
+    assert estop.stop_t_s is not None
+    series = read_series(estop.path, ["cycle/pivot_error_mm", CYCLE_ENTITY])
+    t = series["cycle/pivot_error_mm"].t_s
+    after = t >= estop.stop_t_s - 1e-9  # the first quick-stop cycle starts at the stop
+    assert after.sum() == (estop.kind != 1).sum()
+    assert t[-1] - estop.stop_t_s >= POST_STOP_S
+    assert series[CYCLE_ENTITY].t_s[-1] == pytest.approx(t[-1])
+    rest = series["cycle/pivot_error_mm"].values[-1, 0]
+    assert rest == pytest.approx(estop.pivot_error_mm[-1])
+    assert rest > 0.05  # the quick stop braked each joint on its own ramp: off the port
+    assert estop.pivot_error_mm[estop.n_trajectory - 1] < 1e-3  # on the pivot before it
+    phases = [text for _, text in read_events(estop.path, "events/phase")]
+    assert phases == ["phase: trajectory", "phase: none (quick stop)", "phase: idle"]
+    safety = read_events(estop.path, "events/safety")
+    assert safety[0][0] == pytest.approx(estop.stop_t_s)
+
+
+def test_rows_are_on_both_timelines_one_clock(estop: SampleOperation, estop_summary) -> None:
+    # failed before: only op_time; a message's monotonic t_s could not be lined up
+    assert {TIMELINE, MONOTONIC_TIMELINE} <= set(estop_summary.timelines)
+    op = read_series(estop.path, ["cycle/pivot_error_mm"], timeline=TIMELINE)
+    mono = read_series(estop.path, ["cycle/pivot_error_mm"], timeline=MONOTONIC_TIMELINE)
+    d = mono["cycle/pivot_error_mm"].t_s - op["cycle/pivot_error_mm"].t_s
+    assert np.allclose(d, STARTED_S, atol=1e-6)
+    lo, hi = estop_summary.time_range_s[MONOTONIC_TIMELINE]
+    end = max(estop.t_s[-1], STARTED_S + estop.duration_s)  # the cycles, or the whole plan
+    assert lo == pytest.approx(STARTED_S) and hi == pytest.approx(end)
+
+
+def test_planned_setpoint_and_measured_per_joint_and_the_limit_lines(
+    estop: SampleOperation,
+) -> None:
+    names = [f"joints/q{j}" for j in range(1, 6)] + [f"joints/q{j}/planned" for j in range(1, 6)]
+    names += ["cycle/pivot_error_mm/limits", "cycle/clearance_mm/limits"]
+    series = read_series(estop.path, names)
+    sp = series["joints/q2"].values[:, 0]
+    assert np.array_equal(np.isnan(sp), np.isnan(estop.setpoint_rad[:, 1]))  # NaN kept: none sent
+    assert np.allclose(series["joints/q4"].values[:, 1], estop.measured_rad[:, 3])
+    planned = series["joints/q1/planned"]
+    assert planned.t_s[-1] == pytest.approx(estop.duration_s)  # the whole plan, in time
+    for key, values in (("pivot_error_mm", (2.0, 1.0)), ("clearance_mm", (2.0, 5.0))):
+        lim = series[f"cycle/{key}/limits"]
+        assert np.all(lim.values == values)  # (hard limit, warning), SafetyLimits()
+        assert lim.t_s[0] == 0.0 and lim.t_s[-1] == pytest.approx(estop.t_s[-1] - STARTED_S)
+        assert lim.t_s.shape[0] <= estop.t_s[-1] - STARTED_S + 2  # a row a second, not a cycle
+
+
+def test_exact_clearance_is_sampled_at_most_once_per_period(estop: SampleOperation) -> None:
+    s = read_series(estop.path, ["cycle/clearance_mm/bladder", "cycle/clearance_mm/cavity"])
+    t = s["cycle/clearance_mm/bladder"].t_s
+    assert np.all(np.diff(np.floor(t / CLEARANCE_PERIOD_S)) >= 1)
+    span = estop.t_s[-1] - estop.t_s[0]
+    assert t.shape[0] >= 0.5 * span / CLEARANCE_PERIOD_S
+    assert np.all(s["cycle/clearance_mm/bladder"].values > 2.0)  # the plan keeps clear
+
+
+def test_rerun_rrd_print_shows_the_blueprint_and_one_forceps_row_per_cycle(
+    estop: SampleOperation,
+) -> None:
+    # the acceptance check, with rerun's own CLI
+    out = subprocess.run(
+        [*rerun_cli(), "rrd", "print", str(estop.path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
+    assert "Blueprint" in out
+    rows = [  # the per-cycle chunks (the static one carries the styling, not strips)
+        int(m.group(1))
+        for m in re.finditer(
+            r"with (\d+) rows .* - /patient/forceps - data columns: \[[^\]]*strips", out
+        )
+    ]
+    assert sum(rows) == estop.t_s.shape[0]
+
+
+# --------------------------------------------------------------------------- kinematics
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=5, max_size=5))
+def test_the_drawn_arm_is_the_planners_kinematics(q: list[float]) -> None:
+    kin = _kin()
+    qa = np.asarray([q])
+    p = arm_poses(kin, qa)
+    tip, wrist, d = kin.forward5(qa)
+    assert np.allclose(p.tip_mm, tip) and np.allclose(p.wrist_mm, wrist)
+    assert np.allclose(p.links_mm[:, -1], wrist) and np.allclose(p.links_mm[:, 0], kin.shoulder_mm)
+    assert np.allclose(np.linalg.norm(p.links_mm[:, 1] - p.links_mm[:, 0], axis=1), kin.l2_mm)
+    assert np.allclose(p.pivot_error_mm, kin.pivot_error_mm(qa))
+    assert np.allclose(np.cross(p.axis_point_mm - p.wrist_mm, d), 0.0, atol=1e-6)  # on the axis
+
+
+def test_on_the_constraint_the_forceps_passes_through_the_port() -> None:
+    kin = _kin()
+    q = kin.full_config(np.array([[1.4, 0.6, -0.85], [1.5, 0.7, -0.9]]))
+    p = arm_poses(kin, q)
+    assert np.allclose(p.axis_point_mm, kin.port_mm, atol=1e-6)
+    assert np.all(p.pivot_error_mm < 1e-6)
+
+
+# --------------------------------------------------------------------------- the batch API
+def _batch(n: int, t0: float = STARTED_S) -> dict[str, np.ndarray]:
+    q = np.tile(_kin().full_config(np.array([[1.4, 0.6, -0.85]])), (n, 1))
+    return {
+        "t_s": t0 + np.arange(n) * 0.004,
+        "setpoint_rad": q,
+        "measured_rad": q + 1e-4,
+        "pivot_error_mm": np.full(n, 0.01),
+        "clearance_mm": np.r_[np.full(n - 2, np.inf), 4.0, 3.5],
+        "kind": np.ones(n, dtype=np.int8),
+    }
+
+
+def test_log_cycles_checks_shapes_and_counts_without_raising(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.WARNING, logger="service.recording"):
+        rec = OperationRecorder(tmp_path, "bad", started_s=STARTED_S, kinematics=_kin())
+        good = _batch(10)
+        assert rec.log_cycles(**good) == 10
+        for key, bad in (
+            ("setpoint_rad", np.zeros((10, 4))),
+            ("kind", np.full(10, 7)),
+            ("t_s", good["t_s"][::-1].copy()),
+            ("pivot_error_mm", np.zeros(9)),
+        ):
+            assert rec.log_cycles(**{**good, key: bad}) == 0
+        report = rec.close()
+    assert rec.error_counts == {"log_cycles": 4}
+    assert sum("rerun recording" in m for m in caplog.messages) == 1  # once per kind
+    assert report.state is RecordingState.DEGRADED and report.n_cycles == 10
+    assert (
+        "4 log_cycles calls failed" in report.reason
+        and "setpoint_rad shape (10, 4)" in report.reason
+    )
+    assert check_recording(rec.path).rows_per_entity[CYCLE_ENTITY] == 10
+    strict = OperationRecorder(tmp_path, "strict", started_s=STARTED_S, strict=True)
+    with pytest.raises(ValueError, match=r"kind values \[7\] not in"):
+        strict.log_cycles(**{**good, "kind": np.full(10, 7)})
+    with pytest.raises(ValueError, match="roadmap space 'cartesian'"):
+        strict.log_roadmap(np.zeros((2, 3)), [[0, 1]], space="cartesian")  # type: ignore[arg-type]
+    strict.close()
+
+
+def test_a_recorder_without_kinematics_records_the_time_series_only(tmp_path: Path) -> None:
+    with OperationRecorder(tmp_path, "plain", started_s=STARTED_S, strict=True) as rec:
+        rec.log_cycles(**_batch(20))
+    s = check_recording(rec.path)
+    assert s.rows_per_entity["cycle/pivot_error_mm"] == 20
+    assert s.rows_per_entity["cycle/clearance_mm/monitor"] == 2  # only the finite ones
+    assert s.rows_per_entity.get(CYCLE_ENTITY, 0) == 0  # no arm without its kinematics
+
+
+def test_the_per_call_interface_records_every_call_spread_over_later_calls(
+    tmp_path: Path,
+) -> None:
+    kin = _kin()
+    rec = OperationRecorder(tmp_path, "legacy", kinematics=kin, strict=True, cycle_flush_every=8)
+    b = _batch(30, t0=0.0)  # legacy clock: seconds since the start
+    for k in range(30):
+        rec.log_cycle(
+            float(b["t_s"][k]), b["setpoint_rad"][k], b["measured_rad"][k], 0.01, float("inf")
+        )
+    assert len(rec._pending) > 0  # a batch is still being sent, piece by piece
+    report = rec.close()
+    assert report.ok and report.n_cycles == 30
+    s = check_recording(rec.path)
+    assert s.rows_per_entity[CYCLE_ENTITY] == 30 and MONOTONIC_TIMELINE not in s.timelines
+
+
+def test_a_full_bladder_recording_keeps_the_plan_and_roadmap(tmp_path: Path) -> None:
     scene = load_builtin_scene("bladder")
     kin = SaroaKinematics(load_robot(), scene.setup)
     planner = make_planner("joint", kin, scene)
     planner.build()
     plan = planner.plan(np.array(scene.spec.default_start_mm), np.array(scene.spec.default_goal_mm))
-    assert plan.ok, plan.reason
-    return scene, kin, planner, plan
-
-
-def _record_operation(
-    rec: OperationRecorder, scene: AnalyticScene, kin: SaroaKinematics, planner, plan
-) -> int:
-    """Everything an operation logs; returns the number of cycles."""
-    rec.log_scene(scene, map_boundary(scene, kin, 2000))
-    rm = planner.roadmap
-    rec.log_roadmap(rm.nodes, rm.edges, space="joint")
-    rec.log_roadmap(plan.tip_mm, np.stack([np.arange(10), np.arange(1, 11)], 1), space="position")
-    rec.log_plan(plan)
-    # a stand-in timing: uniform in time over 2 s (the real one is planning.timing)
-    m = plan.q_rad.shape[0]
-    t = np.linspace(0.0, 2.0, m)
-    qd = np.gradient(plan.q_rad, t, axis=0)
-    qdd = np.gradient(qd, t, axis=0)
-    rec.log_trajectory(t, plan.q_rad, qd, qdd)
-    rec.log_operating_state(0.0, "moving", "operation op-1 started")
-    n_cycles = 1000
-    t_cyc = np.arange(n_cycles) * CYCLE_PERIOD_S
-    idx = np.minimum((t_cyc / 2.0 * (m - 1)).astype(int), m - 1)
-    rng = np.random.default_rng(0)
-    setpoints = plan.q_rad[idx]
-    measured = setpoints + rng.normal(0.0, 1e-4, setpoints.shape)
-    pivot = np.abs(rng.normal(0.0, 0.05, n_cycles))
-    clearance = rng.uniform(5.0, 40.0, n_cycles)
-    cost_s = np.zeros(n_cycles)
-    for k in range(n_cycles):
-        t0 = time.perf_counter()
-        rec.log_cycle(float(t_cyc[k]), setpoints[k], measured[k], pivot[k], clearance[k])
-        cost_s[k] = time.perf_counter() - t0
-    us = cost_s * 1e6
-    print(  # a measurement, not an assertion (tests never assert wall-clock time)
-        f"\nlog_cycle over {n_cycles} calls: mean {us.mean():.1f} us (flushes included), "
-        f"median {np.median(us):.1f} us, p99 {np.percentile(us, 99):.1f} us, "
-        f"max {us.max():.0f} us"
-    )
-    rec.log_safety_event(1.0, "clearance 4.8 mm below 5.0 mm", level="warning")
-    rec.log_operating_state(float(t_cyc[-1]), "holding", "goal reached")
-    return n_cycles
-
-
-def test_full_bladder_recording_is_valid_and_lists_the_entities(
-    tmp_path: Path, bladder_plan
-) -> None:
-    scene, kin, planner, plan = bladder_plan
-    with OperationRecorder(tmp_path, "op-1", strict=True) as rec:
-        assert rec.enabled and rec.path is not None
-        assert rec.path.parent == tmp_path and rec.path.name.endswith("-op-1.rrd")
-        n_cycles = _record_operation(rec, scene, kin, planner, plan)
-    assert not rec.enabled and rec.errors == []
-    assert rec.n_cycles == n_cycles
-    assert rec.t_range_s == (0.0, 2.0)  # the trajectory spans 2 s, the cycles 1.998 s
-    rec.close()  # idempotent
-
-    summary = check_recording(rec.path)
-    assert summary.ok, summary.reason
-    assert summary.status is RecordingStatus.OK and summary.size_bytes > 10_000
-    expected = {
+    with OperationRecorder(tmp_path, "op-1", kinematics=kin, strict=True) as rec:
+        rec.log_scene(scene, map_boundary(scene, kin, 2000))
+        rec.log_roadmap(planner.roadmap.nodes, planner.roadmap.edges, space="joint")
+        rec.log_roadmap(
+            plan.tip_mm, np.stack([np.arange(10), np.arange(1, 11)], 1), space="position"
+        )
+        rec.log_plan(plan)
+        rec.log_operating_state(0.0, "BUSY", "op-1")
+    s = check_recording(rec.path)
+    assert s.ok, s.reason
+    assert {
         "patient/scene/cavity",
         "patient/scene/bladder",
         "patient/scene/port",
         "patient/roadmap",
         "patient/plan/tip_path",
-        "patient/plan/wrist_path",
-        "joint_space/boundary",
+        "patient/plan/start",
+        "patient/plan/goal",
+        "patient/arm/column",
         "joint_space/boundary/points",
-        "joint_space/roadmap",
+        "joint_space/limits",
         "joint_space/plan/path",
-        "joint_space/plan/nodes",
         "plan/status",
-        "trajectory/q_rad",
-        "trajectory/qd_rad_s",
-        "trajectory/qdd_rad_s2",
-        "cycle/setpoint_q_rad",
-        "cycle/measured_q_rad",
-        "cycle/tracking_error_rad",
-        "cycle/pivot_error_mm",
-        "cycle/clearance_mm",
-        "events/safety",
-        "events/operating_state",
-    }
-    assert expected <= set(summary.entity_paths), expected - set(summary.entity_paths)
-    assert "op_time" in summary.timelines
-    assert {"Mesh3D:vertex_positions", "Scalars:scalars", "TextLog:text"} <= set(summary.components)
-    # 1000 cycles + the trajectory's rows + static rows; 5 cycle entities x 1000 rows
-    assert summary.n_rows >= 5 * n_cycles + 3 * plan.q_rad.shape[0]
+    } <= set(s.entity_paths)
+    assert {"LineStrips3D:strips", "Mesh3D:vertex_positions", "TextLog:text"} <= set(s.components)
 
 
-def test_a_recording_that_was_not_closed_has_no_footer(tmp_path: Path) -> None:
-    rec = OperationRecorder(tmp_path, "killed", strict=True)
-    rec.log_safety_event(0.5, "estop", level="ERROR")
+# --------------------------------------------------------------------------- failure
+def test_a_recording_that_was_not_closed_or_was_cut_reads_without_its_footer(
+    estop: SampleOperation, tmp_path: Path
+) -> None:
+    data = estop.path.read_bytes()
+    open_ = tmp_path / "open.rrd"
+    rec = OperationRecorder(tmp_path, "killed", started_s=STARTED_S, strict=True)
+    rec.log_cycles(**_batch(5))
     rec.flush()
     assert rec.path is not None
-    data = rec.path.read_bytes()
+    open_.write_bytes(rec.path.read_bytes())  # what a SIGKILL leaves: flushed bytes, no footer
     rec.close()
-    # what a SIGKILL leaves: the bytes flushed so far, no footer
+    assert footer_state(open_)[0] == "no_footer"
+    s = check_recording(open_)
+    assert s.status is RecordingStatus.NO_FOOTER and s.rows_per_entity["cycle/pivot_error_mm"] == 5
+
     torn = tmp_path / "torn.rrd"
-    torn.write_bytes(data)
-    summary = check_recording(torn)
-    assert summary.status is RecordingStatus.NO_FOOTER, summary.reason
-    assert summary.readable and not summary.ok
+    torn.write_bytes(data[: len(data) // 2])  # cut inside a message
+    state, why = footer_state(torn)
+    assert state == "torn" and "ends inside a message" in why
+    s = check_recording(torn)
+    assert s.status is RecordingStatus.NO_FOOTER and s.readable and not s.ok
+    assert 0 < s.lost_bytes < len(data) // 2
+    assert 0 < s.rows_per_entity[CYCLE_ENTITY] < estop.t_s.shape[0]
 
 
-def test_check_recording_on_missing_and_garbage_files(tmp_path: Path) -> None:
+def test_check_recording_on_missing_empty_and_garbage_files(tmp_path: Path) -> None:
     assert check_recording(tmp_path / "nope.rrd").status is RecordingStatus.MISSING
-    junk = tmp_path / "junk.rrd"
-    junk.write_bytes(b"not a recording\n")
-    summary = check_recording(junk)
-    assert summary.status is RecordingStatus.UNREADABLE and not summary.readable
-    assert "junk.rrd" in summary.reason
+    for name, data in (("empty.rrd", b""), ("junk.rrd", b"not a recording\n")):
+        f = tmp_path / name
+        f.write_bytes(data)
+        s = check_recording(f)
+        assert s.status is RecordingStatus.UNREADABLE and not s.readable
+        assert name in s.reason
 
 
+def test_a_full_disk_is_reported_as_a_truncated_recording(tmp_path: Path) -> None:
+    # issue 9 finding 7: the final result named a truncated file with no reason
+    code = textwrap.dedent(
+        f"""
+        import json, resource, signal, numpy as np
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes fail with EFBIG instead
+        from service.recording import OperationRecorder
+        from tests.test_recording import _batch
+        rec = OperationRecorder({str(tmp_path)!r}, "full", started_s=1000.0)
+        rec.flush()
+        limit = rec.path.stat().st_size + 40_000
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))  # the disk fills here
+        for k in range(12):
+            rec.log_cycles(**_batch(250, t0=1000.0 + k))
+        print(json.dumps({{**rec.close().to_json(), "limit": limit}}))
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    )
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["state"] == "truncated", report
+    assert "truncated" in report["reason"] and report["path"].endswith("-full.rrd")
+    assert report["size_bytes"] <= report["limit"]
+
+
+def test_unwritable_out_dir_does_not_raise_and_reports(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    with caplog.at_level(logging.WARNING, logger="service.recording"):
+        rec = OperationRecorder(blocker / "recordings", "op-1", started_s=STARTED_S)
+        assert rec.log_cycles(**_batch(3)) == 0
+        rec.log_cycle(0.0, np.zeros(5), np.zeros(5), 0.0, 10.0)
+        rec.log_safety_event(STARTED_S, "still fine")
+        report = rec.close()
+    assert not rec.enabled and rec.path is None
+    assert report.state is RecordingState.FAILED and report.path is None
+    assert report.reason.startswith("no recording: open: ") and "a_file" in report.reason
+    assert rec.error_counts == {"open": 1}
+    assert sum("rerun recording" in m for m in caplog.messages) == 1
+    with pytest.raises(OSError):
+        OperationRecorder(blocker / "recordings", "op-1", strict=True)
+
+
+def test_a_recorder_never_closed_warns(tmp_path: Path) -> None:
+    rec = OperationRecorder(tmp_path, "forgotten", strict=True)
+    with pytest.warns(ResourceWarning, match="never closed"):
+        rec.__del__()
+    assert rec.close().ok and rec.close() == rec.report()  # idempotent, the same report
+
+
+# --------------------------------------------------------------------------- file names
 def test_two_recorders_with_the_same_operation_id_write_two_files(tmp_path: Path) -> None:
     a = OperationRecorder(tmp_path, "op/7 again", strict=True)
     b = OperationRecorder(tmp_path, "op/7 again", strict=True)
@@ -175,7 +437,7 @@ def test_a_taken_name_gets_a_suffix_and_is_never_overwritten(
         def now(cls, tz: tzinfo | None = None) -> FrozenClock:
             return cls(2026, 12, 13, 9, 30, 0, 123456, tzinfo=tz)
 
-    monkeypatch.setattr(recording, "datetime", FrozenClock)
+    monkeypatch.setattr(recorder_module, "datetime", FrozenClock)
     stem = "20261213T093000.123456Z-op-9"
     (tmp_path / f"{stem}.rrd").write_bytes(b"precious")
     a = OperationRecorder(tmp_path, "op-9", strict=True)
@@ -187,12 +449,13 @@ def test_a_taken_name_gets_a_suffix_and_is_never_overwritten(
     assert check_recording(b.path).ok
 
 
+# --------------------------------------------------------------------------- viewers
 def test_open_viewer_spawns_the_rerun_cli_on_the_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     calls: list[list[str]] = []
     monkeypatch.setattr(
-        recording.subprocess, "Popen", lambda args, **kw: calls.append(list(args)) or "proc"
+        viewer_module.subprocess, "Popen", lambda args, **kw: calls.append(list(args)) or "proc"
     )
     f = tmp_path / "x.rrd"
     with pytest.raises(FileNotFoundError, match="no such file"):
@@ -203,59 +466,76 @@ def test_open_viewer_spawns_the_rerun_cli_on_the_file(
     assert Path(rerun_cli()[0]).parent == Path(sys.executable).parent
 
 
-def test_unwritable_out_dir_does_not_raise_and_reports(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+def _listening(pid: int) -> set[tuple[str, int]]:
+    procs = [psutil.Process(pid), *psutil.Process(pid).children(recursive=True)]
+    out: set[tuple[str, int]] = set()
+    for p in procs:
+        for c in p.net_connections(kind="inet"):
+            if c.status == psutil.CONN_LISTEN:
+                out.add((c.laddr.ip, c.laddr.port))
+    return out
+
+
+def test_serve_web_listens_on_loopback_only(estop: SampleOperation) -> None:
+    with serve_web(estop.path) as server:
+        listening = _listening(server.process.pid)
+        assert {ip for ip, _ in listening} == {"127.0.0.1"}
+        ports = {port for _, port in listening}
+        assert int(server.http_addr.rsplit(":", 1)[1]) in ports
+        assert int(server.grpc_addr.rsplit(":", 1)[1]) in ports
+        assert server.url.startswith(f"http://{server.http_addr}?url=")
+    assert server.process.poll() is not None
+
+
+def test_saroa_replay_web_serves_on_loopback_and_stops_on_sigterm(
+    estop: SampleOperation,
 ) -> None:
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a directory")
-    with caplog.at_level(logging.WARNING, logger="service.recording"):
-        rec = OperationRecorder(blocker / "recordings", "op-1")
-        rec.log_cycle(0.0, np.zeros(5), np.zeros(5), 0.0, 10.0)
-        rec.log_safety_event(0.0, "still fine")
-        rec.flush()
-        rec.close()
-    assert not rec.enabled and rec.path is None
-    assert len(rec.errors) == 1 and rec.errors[0].startswith("open: ")
-    assert rec.error_counts == {"open": 1}
-    assert sum("rerun recording" in m for m in caplog.messages) == 1
-    with pytest.raises(OSError):
-        OperationRecorder(blocker / "recordings", "op-1", strict=True)
+    # failed before: `replay` had no --web (it opened a native viewer on 0.0.0.0:9876)
+    saroa = Path(sys.executable).parent / "saroa"
+    proc = subprocess.Popen(
+        [str(saroa), "replay", str(estop.path), "--web"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        url = proc.stdout.readline().strip()
+        assert "(loopback only)" in first and url.startswith("http://127.0.0.1:")
+        deadline = time.monotonic() + 30
+        listening: set[tuple[str, int]] = set()
+        while time.monotonic() < deadline and len(listening) < 2:
+            listening = _listening(proc.pid)
+            time.sleep(0.2)
+        assert len(listening) >= 2 and {ip for ip, _ in listening} == {"127.0.0.1"}
+        children = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+        _, alive = psutil.wait_procs(children, timeout=10)
+        assert not alive
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
-def test_bad_input_is_counted_logged_once_and_raised_only_when_strict(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    with caplog.at_level(logging.WARNING, logger="service.recording"):
-        rec = OperationRecorder(tmp_path, "lenient", cycle_flush_every=4)
-        for k in range(3):
-            rec.log_cycle(k * 0.002, np.zeros(4), np.zeros(5), 0.0, 10.0)  # 4 joints: bad
-        rec.log_trajectory(np.zeros(3), np.zeros((3, 5)), np.zeros((2, 5)), np.zeros((3, 5)))
-        for k in range(6):
-            rec.log_cycle(k * 0.002, np.zeros(5), np.zeros(5), 0.0, 10.0)
-        rec.close()
-    assert rec.error_counts == {"log_cycle": 3, "log_trajectory": 1}
-    assert "qd_rad_s shape (2, 5): expected (3, 5)" in rec.errors[-1]
-    assert sum("rerun recording" in m for m in caplog.messages) == 2  # once per kind
-    assert rec.n_cycles == 6  # the good cycles were all recorded
-    assert check_recording(rec.path).ok
-
-    strict = OperationRecorder(tmp_path, "strict", strict=True)
-    with pytest.raises(ValueError, match="could not broadcast"):
-        strict.log_cycle(0.0, np.zeros(4), np.zeros(5), 0.0, 10.0)
-    with pytest.raises(ValueError, match="roadmap space 'cartesian'"):
-        strict.log_roadmap(np.zeros((2, 3)), [[0, 1]], space="cartesian")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="edge index outside"):
-        strict.log_roadmap(np.zeros((2, 3)), [[0, 2]])
-    strict.close()
+def test_saroa_replay_check_summarises_the_recording(estop: SampleOperation) -> None:
+    saroa = Path(sys.executable).parent / "saroa"
+    out = subprocess.run(
+        [str(saroa), "replay", str(estop.path), "--check"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+        env={**os.environ},
+    ).stdout
+    assert out.startswith("ok: verified")
+    assert f"cycles {estop.t_s.shape[0]}" in out
+    assert "blueprint: patient (mm), arm (mm)" in out
 
 
-def test_a_recorder_never_closed_warns(tmp_path: Path) -> None:
-    rec = OperationRecorder(tmp_path, "forgotten", strict=True)
-    with pytest.warns(ResourceWarning, match="never closed"):
-        rec.__del__()
-    rec.close()
-
-
+# --------------------------------------------------------------------------- geometry
 def test_icosphere_is_a_closed_outward_unit_sphere() -> None:
     for n in range(4):
         v, f = icosphere(n)
@@ -270,29 +550,17 @@ def test_icosphere_is_a_closed_outward_unit_sphere() -> None:
         assert np.all(np.einsum("ij,ij->i", normal, a + b + c) > 0)  # outward
 
 
-def test_ellipsoid_mesh_lies_on_the_ellipsoid() -> None:
+def test_ellipsoid_mesh_and_wireframe_lie_on_the_ellipsoid() -> None:
     c, r = np.array([750.0, 0.0, -450.0]), np.array([75.0, 60.0, 40.0])
     v, _, n = ellipsoid_mesh(c, r, 2)
     assert np.allclose(np.sum(((v - c) / r) ** 2, axis=1), 1.0)
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
     assert np.all(np.einsum("ij,ij->i", n, v - c) > 0)
     assert v[:, 2].min() == pytest.approx(-490.0) and v[:, 0].max() == pytest.approx(825.0)
-
-
-def test_parse_stats_reads_the_rerun_041_layout() -> None:
-    text = (
-        "Overview\n----------\nnum_chunks = 5\nnum_rows = 5\u2009930\n"
-        "num_chunks_without_components = 0 (0.000%)\n\n"
-        "Num chunks per entity\n---------------------\n/__properties: 1\n/cycle/e: 2\n\n"
-        "Num chunks per index\n--------------------\nop_time: 3\n"
-    )
-    sec = parse_stats(text)
-    assert sec["Overview"] == {
-        "num_chunks": "5",
-        "num_rows": "5\u2009930",
-        "num_chunks_without_components": "0 (0.000%)",
-    }
-    assert parse_count(sec["Overview"]["num_rows"]) == 5930
-    assert parse_count(sec["Overview"]["num_chunks_without_components"]) == 0
-    assert sec["Num chunks per entity"] == {"/__properties": "1", "/cycle/e": "2"}
-    assert sec["Num chunks per index"] == {"op_time": "3"}
+    rings = ellipsoid_wireframe(c, r, n_latitudes=5, n_longitudes=8, samples=32)
+    assert len(rings) == 13 and all(ring.shape == (33, 3) for ring in rings)
+    pts = np.concatenate(rings)
+    assert np.allclose(np.sum(((pts - c) / r) ** 2, axis=1), 1.0)
+    assert np.allclose(rings[0][0], rings[0][-1])  # latitude rings are closed
+    with pytest.raises(ValueError, match="samples = 2"):
+        ellipsoid_wireframe(c, r, samples=2)
