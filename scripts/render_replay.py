@@ -59,7 +59,7 @@ from service.recording import (  # noqa: E402
     serve_web,
 )
 
-LOAD_TIMEOUT_S = 900.0
+LOAD_TIMEOUT_S = 2400.0
 """Upper bound on the first load of the recording in the page (under load, software
 rendering on two shared cores is slow: a busy viewer paints no frames and answers late)."""
 SETTLE_S = 6.0
@@ -124,9 +124,9 @@ def decode(b: bytes) -> dict[int, list[Any]]:
 # rerun 0.41: ViewerControlRequest oneof kind: get_state = 3, set_time_cursor = 6.
 # SetTimeCursorRequest: timeline = 2 (Timeline: name = 1), time = 3 (TimelineTime: time = 1,
 # int64 ns), play_state = 5 (PLAY_STATE_PAUSED = 1). GetStateResponse: recordings = 3
-# (ViewerRecording: store_id = 1, timelines = 2), loading = 7. SetTimeCursorResponse:
-# timeline = 2, time = 4.
-GET_STATE = _field(3, b"")
+# (ViewerRecording: store_id = 1, timelines = 2 (ViewerTimeline: timeline = 1, time_range = 3
+# (TimeRange: start = 1, end = 2))), loading = 7. SetTimeCursorResponse: timeline = 2,
+# time = 4.
 
 
 def set_time_cursor(timeline: str, t_ns: int) -> bytes:
@@ -273,6 +273,21 @@ class ViewerPage:
             raise RuntimeError(f"viewer control: {value[4:]}")
         return base64.b64decode(value[3:])
 
+    def state(self, timeout_s: float = 120.0) -> dict[int, list[Any]]:
+        """The viewer's ``GetStateResponse``, decoded one level. ``viewer_state()`` answers
+        at once; ``viewer_control`` waits for a frame, which a busy software-rendered viewer
+        may not paint for minutes."""
+        value = self._eval(
+            "window._handle === undefined ? 'nohandle' : (() => { const b = "
+            "window._handle.viewer_state(); let s = ''; for (let i = 0; i < b.length; i += "
+            "8192) { s += String.fromCharCode.apply(null, Array.from(b.subarray(i, i + 8192))); }"
+            " return btoa(s); })()",
+            timeout_s,
+        )
+        if value == "nohandle":
+            raise LookupError("the viewer has not started yet")
+        return decode(base64.b64decode(str(value)))
+
     def _eval(self, expr: str, timeout_s: float = 60.0) -> Any:
         res = self.chrome.call(
             "Runtime.evaluate",
@@ -282,13 +297,14 @@ class ViewerPage:
         )
         return res.get("result", {}).get("value")
 
-    def wait_loaded(self, timeline: str, timeout_s: float, grace_s: float = GRACE_S) -> str:
-        """Wait until a recording with ``timeline`` is open and nothing is loading; its
-        store id.
+    def wait_loaded(self, last_log_time_ns: int, timeout_s: float, grace_s: float = GRACE_S) -> str:
+        """Wait until the recording is open with all its data (its ``log_time`` reaches
+        ``last_log_time_ns``, the file's last row: the web viewer streams the file from the
+        server, and a served stream never counts as "loading"); its store id.
 
         The viewer's control API is not called until the viewer has started and
-        ``grace_s`` more have passed, and a frame has been captured: a control request
-        during start-up left the viewer on its welcome page, the recording never opened.
+        ``grace_s`` more have passed: a control request during start-up left the viewer on
+        its welcome page, the recording never opened.
         """
         deadline = time.monotonic() + timeout_s
         while self._eval("window._handle !== undefined") is not True:
@@ -297,25 +313,31 @@ class ViewerPage:
             time.sleep(2.0)
         _note(f"the viewer started; waiting {grace_s:.0f} s before driving it")
         time.sleep(grace_s)
-        self.screenshot()
         last = "no answer yet"
+        next_note = time.monotonic() + 60.0
         while time.monotonic() < deadline:
+            if time.monotonic() > next_note:
+                _note(f"still loading: {last}")
+                next_note = time.monotonic() + 60.0
             try:
-                state = decode(decode(self.viewer_control(GET_STATE, timeout_s=180.0))[3][0])
-            except (LookupError, KeyError, TimeoutError) as exc:
+                state = self.state(timeout_s=300.0)
+            except (LookupError, KeyError, TimeoutError, ValueError) as exc:
                 last = f"{type(exc).__name__}: {exc}"
+                time.sleep(5.0)
                 continue
-            loading = state.get(7, [])
             for rec in state.get(3, []):
                 r = decode(rec)
                 store = r.get(1, [b""])[0].decode()
-                names = {
-                    decode(decode(tl).get(1, [b""])[0]).get(1, [b""])[0].decode()
-                    for tl in r.get(2, [])
-                }
-                if store.startswith("Recording:") and timeline in names and not loading:
-                    return str(store)
-            last = f"{len(state.get(3, []))} stores open, {len(loading)} loading"
+                if not store.startswith("Recording:"):
+                    continue
+                for tl in r.get(2, []):
+                    t = decode(tl)
+                    name = decode(t.get(1, [b""])[0]).get(1, [b""])[0].decode()
+                    end = decode(t[3][0]).get(2, [0])[0] if 3 in t else 0
+                    if name == "log_time":
+                        if end >= last_log_time_ns:
+                            return str(store)
+                        last = f"{(last_log_time_ns - end) * 1e-9:.1f} s of log_time to come"
             time.sleep(5.0)
         raise TimeoutError(f"the recording did not load within {timeout_s:.0f} s ({last})")
 
@@ -377,12 +399,17 @@ def render(
     chromium: str = "chromium",
     colors: int = 128,
     settle_s: float = SETTLE_S,
+    name: str | None = None,
 ) -> list[Path]:
-    """Screenshots of ``path`` at ``instants_s`` (``op_time`` s) as
-    ``<out_dir>/<stem>-<k>-<t>s.png``; returns their paths."""
+    """Screenshots of ``path`` at ``instants_s`` (``op_time`` s) as ``<out_dir>/<name>-<k>.png``
+    (``k`` from 1; ``name`` defaults to the file name after its time stamp); returns their
+    paths."""
     exe = shutil.which(chromium)
     if exe is None:
         raise FileNotFoundError(f"{chromium}: not found (apt-get install -y chromium)")
+    summary = check_recording(path)
+    if not summary.readable or "log_time" not in summary.time_range_ns:
+        raise ValueError(f"{path}: {summary.reason}")
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     t0 = time.monotonic()
@@ -391,14 +418,13 @@ def render(
         chrome = Chromium(exe, width, height)
         try:
             page = ViewerPage(chrome, server.url + "&renderer=webgl", width, height)
-            store = page.wait_loaded(TIMELINE, LOAD_TIMEOUT_S)
+            store = page.wait_loaded(summary.time_range_ns["log_time"][1], LOAD_TIMEOUT_S)
             _note(f"{store} loaded after {time.monotonic() - t0:.0f} s")
             for k, t in enumerate(instants_s):
                 shown = page.set_time(TIMELINE, t)
                 time.sleep(settle_s)
                 png = page.screenshot()
-                name = f"{path.stem.split('-', 1)[-1]}-{k + 1}-{shown:.2f}s.png"
-                dest = out_dir / name
+                dest = out_dir / f"{name or path.stem.split('-', 1)[-1]}-{k + 1}.png"
                 dest.write_bytes(_small_png(png, colors) if colors else png)
                 written.append(dest)
                 print(f"{dest}  op_time {shown:.3f} s", flush=True)
@@ -416,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=1000, help="viewport height, px")
     ap.add_argument("--chromium", default="chromium", help="the Chromium executable")
     ap.add_argument("--colors", type=int, default=128, help="PNG palette size (0: full colour)")
+    ap.add_argument("--name", help="file name prefix (default: the recording's, after its stamp)")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # clean up the server and browser
     try:
@@ -430,6 +457,7 @@ def main(argv: list[str] | None = None) -> int:
             height=args.height,
             chromium=args.chromium,
             colors=args.colors,
+            name=args.name,
         )
     except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"render_replay: {type(exc).__name__}: {exc}", file=sys.stderr)

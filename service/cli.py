@@ -335,8 +335,14 @@ def _serve_replay(file: Path, serve_web: Any) -> None:
     except (OSError, RuntimeError) as exc:
         fail(str(exc), 1)
     with server:
+        http_port = server.http_addr.rsplit(":", 1)[-1]
+        grpc_port = server.grpc_addr.rsplit(":", 1)[-1]
         typer.echo(f"rerun web viewer on {server.http_addr} (loopback only): open")
         typer.echo(f"  {server.url}")
+        typer.echo(
+            f"  from another machine: ssh -L {http_port}:127.0.0.1:{http_port} "
+            f"-L {grpc_port}:127.0.0.1:{grpc_port} THIS_HOST, then open the URL there"
+        )
         typer.echo("  (add &renderer=webgl for a browser without WebGPU; Ctrl-C stops)")
         while not stop.wait(0.2):
             if server.process.poll() is not None:

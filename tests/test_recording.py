@@ -241,7 +241,7 @@ def test_log_cycles_checks_shapes_and_counts_without_raising(
         assert rec.log_cycles(**good) == 10
         for key, bad in (
             ("setpoint_rad", np.zeros((10, 4))),
-            ("kind", np.full(10, 7)),
+            ("kind", np.full(10, 0.5)),
             ("t_s", good["t_s"][::-1].copy()),
             ("pivot_error_mm", np.zeros(9)),
         ):
@@ -256,8 +256,12 @@ def test_log_cycles_checks_shapes_and_counts_without_raising(
     )
     assert check_recording(rec.path).rows_per_entity[CYCLE_ENTITY] == 10
     strict = OperationRecorder(tmp_path, "strict", started_s=STARTED_S, strict=True)
-    with pytest.raises(ValueError, match=r"kind values \[7\] not in"):
-        strict.log_cycles(**{**good, "kind": np.full(10, 7)})
+    with pytest.raises(ValueError, match="kind dtype float64: expected int8 phase codes"):
+        strict.log_cycles(**{**good, "kind": np.full(10, 0.5)})
+    assert strict.log_cycles(**{**good, "kind": np.full(10, 9, dtype=np.int8)}) == 10
+    strict.close()
+    assert read_events(strict.path, "events/phase") == [(0.0, "phase: kind 9 (unknown)")]
+    strict = OperationRecorder(tmp_path, "strict2", started_s=STARTED_S, strict=True)
     with pytest.raises(ValueError, match="roadmap space 'cartesian'"):
         strict.log_roadmap(np.zeros((2, 3)), [[0, 1]], space="cartesian")  # type: ignore[arg-type]
     strict.close()
@@ -484,7 +488,13 @@ def test_serve_web_listens_on_loopback_only(estop: SampleOperation) -> None:
         assert int(server.http_addr.rsplit(":", 1)[1]) in ports
         assert int(server.grpc_addr.rsplit(":", 1)[1]) in ports
         assert server.url.startswith(f"http://{server.http_addr}?url=")
-    assert server.process.poll() is not None
+        served = server.served  # a copy with its chunks compacted, same rows and blueprint
+        assert served is not None and served != estop.path and served.is_file()
+        copy = check_recording(served)
+        assert copy.n_chunks < check_recording(estop.path).n_chunks
+        assert copy.rows_per_entity[CYCLE_ENTITY] == estop.t_s.shape[0]
+        assert copy.blueprint_views == VIEW_NAMES
+    assert server.process.poll() is not None and not served.exists()
 
 
 def test_saroa_replay_web_serves_on_loopback_and_stops_on_sigterm(

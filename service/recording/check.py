@@ -136,7 +136,9 @@ class RecordingSummary:
     ``entity_paths`` (without the leading ``/``, rerun's ``__properties`` excluded);
     ``chunks_per_entity`` and ``rows_per_entity`` (temporal rows; static rows are in
     ``n_static``); ``timelines`` (``op_time``, ``monotonic``, ``log_time``);
-    ``time_range_s`` per duration timeline (first, last) in seconds; ``components``
+    ``time_range_s`` per duration timeline (first, last) in seconds and ``time_range_ns``
+    per timeline (first, last) as rerun stores it (ns; ``log_time`` since the epoch);
+    ``components``
     (``Archetype:field``); ``n_chunks``, ``n_rows`` (all rows, static included);
     ``blueprint_views``: the view names of the file's blueprint in layout order (empty when
     it has none); ``size_bytes``; ``lost_bytes`` (a torn tail).
@@ -154,6 +156,7 @@ class RecordingSummary:
     rows_per_entity: dict[str, int] = field(default_factory=dict)
     timelines: tuple[str, ...] = ()
     time_range_s: dict[str, tuple[float, float]] = field(default_factory=dict)
+    time_range_ns: dict[str, tuple[int, int]] = field(default_factory=dict)
     components: tuple[str, ...] = ()
     blueprint_views: tuple[str, ...] = ()
     lost_bytes: int = 0
@@ -221,6 +224,7 @@ def check_recording(path: str | os.PathLike[str]) -> RecordingSummary:
             n_chunks = n_rows = n_static = 0
             timelines: set[str] = set()
             ranges: dict[str, tuple[float, float]] = {}
+            ranges_ns: dict[str, tuple[int, int]] = {}
             components: set[str] = set()
             for chunk in reader.stream(store=recordings[0]):
                 path_ = str(chunk.entity_path).lstrip("/")
@@ -243,11 +247,15 @@ def check_recording(path: str | os.PathLike[str]) -> RecordingSummary:
                         components.add(md[b"rerun:component"].decode())
                     elif kind == b"index":
                         timelines.add(f.name)
-                        if pa.types.is_duration(f.type) and rows:
-                            ns = batch.column(i).cast(pa.int64()).to_numpy(zero_copy_only=False)
-                            lo, hi = float(ns.min()) * 1e-9, float(ns.max()) * 1e-9
-                            old = ranges.get(f.name, (lo, hi))
-                            ranges[f.name] = (min(old[0], lo), max(old[1], hi))
+                        if not rows:
+                            continue
+                        ns = batch.column(i).cast(pa.int64()).to_numpy(zero_copy_only=False)
+                        lo_ns, hi_ns = int(ns.min()), int(ns.max())
+                        old_ns = ranges_ns.get(f.name, (lo_ns, hi_ns))
+                        ranges_ns[f.name] = (min(old_ns[0], lo_ns), max(old_ns[1], hi_ns))
+                        if pa.types.is_duration(f.type):
+                            lo, hi = ranges_ns[f.name]
+                            ranges[f.name] = (lo * 1e-9, hi * 1e-9)
             views = _blueprint_views(reader)
     except Exception as exc:  # the reader raises RuntimeError for anything it cannot decode
         return RecordingSummary(
@@ -271,6 +279,7 @@ def check_recording(path: str | os.PathLike[str]) -> RecordingSummary:
         rows_per_entity={k: v[1] for k, v in entities.items()},
         timelines=tuple(sorted(timelines)),
         time_range_s=ranges,
+        time_range_ns=ranges_ns,
         components=tuple(sorted(components)),
         blueprint_views=views,
         lost_bytes=lost,

@@ -36,7 +36,7 @@ from service.recording.layout import (
 FloatArray = NDArray[np.float64]
 Job = Callable[[], None]
 
-__all__ = ["CycleColumns", "Cycles", "Job", "Sink", "time_columns", "validate"]
+__all__ = ["CycleColumns", "Cycles", "Job", "Sink", "phase_name", "time_columns", "validate"]
 
 
 @dataclass(frozen=True)
@@ -94,12 +94,15 @@ def validate(
             raise ValueError(f"{name} shape {arr.shape}: expected ({n},) for {n} cycles")
     if n > 1 and np.any(np.diff(t_op_s) < 0):
         raise ValueError("t_s must be non-decreasing (oldest cycle first)")
-    if not np.all(np.isin(kinds, list(PHASE_NAMES))):
-        raise ValueError(
-            f"kind values {sorted(set(kinds.tolist()) - set(PHASE_NAMES))} not in "
-            f"{sorted(PHASE_NAMES)}"
-        )
+    if not np.issubdtype(kinds.dtype, np.integer) or np.any((kinds < -128) | (kinds > 127)):
+        raise ValueError(f"kind dtype {kinds.dtype}: expected int8 phase codes")
     return Cycles(t_op_s, t_mono_s, sp, meas, pivot, clear, kinds.astype(np.int8))
+
+
+def phase_name(kind: int) -> str:
+    """The phase of a ``kind`` code (an unknown one is named by its number, not refused:
+    the cycle is still worth recording)."""
+    return PHASE_NAMES.get(kind, f"kind {kind} (unknown)")
 
 
 class Sink(Protocol):
@@ -191,7 +194,7 @@ class CycleColumns:
                 "events/phase",
                 float(b.t_op_s[i]),
                 None if b.t_mono_s is None else float(b.t_mono_s[i]),
-                rr.TextLog(f"phase: {PHASE_NAMES[int(kinds[i])]}", level="DEBUG"),
+                rr.TextLog(f"phase: {phase_name(int(kinds[i]))}", level="DEBUG"),
             )
         self._last_kind = int(kinds[-1])
 

@@ -156,6 +156,7 @@ def arm_drawing(kin: ArmLike) -> list[Drawn]:
                     sizes=[q_max[:3] - q_min[:3]],
                     colors=LIMIT_RGB,
                     radii=0.004,
+                    fill_mode="MajorWireframe",
                     labels=["joint limits q1-q3"],
                 ),
             )

@@ -117,7 +117,9 @@ def operation_blueprint() -> rrb.Blueprint:
     millimetre view); below them pivot error and clearance with their limit lines. Right:
     per joint the planned trajectory, the setpoints sent and the measured joint, the
     tracking error, and the events (safety, operating state, phases). The time panel starts
-    on ``op_time``, paused.
+    on ``op_time``, paused, collapsed to its time bar. Hidden until toggled: the roadmaps,
+    the joint-space boundary mesh (its points show) and the joint-limit box (it would set
+    the joint-space view's scale).
     """
     trail_history = rrb.VisibleTimeRanges(
         timeline=TIMELINE,
@@ -142,6 +144,7 @@ def operation_blueprint() -> rrb.Blueprint:
             "/joint_space/trail": trail_history,
             "/joint_space/boundary": rrb.EntityBehavior(visible=False),
             "/joint_space/roadmap": rrb.EntityBehavior(visible=False),
+            "/joint_space/limits": rrb.EntityBehavior(visible=False),  # dwarfs the rest
         },
     )
     pivot = _series_view(VIEW_NAMES[3], "/cycle/pivot_error_mm")
@@ -164,7 +167,7 @@ def operation_blueprint() -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         layout,
-        rrb.TimePanel(timeline=TIMELINE, play_state="paused", state="expanded"),
+        rrb.TimePanel(timeline=TIMELINE, play_state="paused", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         auto_layout=False,

@@ -425,7 +425,8 @@ class OperationRecorder:
         ``clearance_mm`` (N,): the monitor's clearance where it computed one (within its
         warning band), +inf (or NaN) where unknown. ``kind`` (N,) int: the cycle's phase, 0
         none (quick stop), 1 trajectory, 2 stop ramp, 3 hold/settle, 4 idle
-        (:data:`.layout.PHASE_NAMES`); a change is logged under ``events/phase``.
+        (:data:`.layout.PHASE_NAMES`; an unknown code is recorded, named by its number); a
+        change is logged under ``events/phase``.
 
         The arm's forward kinematics and the exact clearance (every surface, at most every
         :data:`.layout.CLEARANCE_PERIOD_S`) are computed here. Cost: about 20

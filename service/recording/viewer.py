@@ -14,17 +14,20 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
-__all__ = ["WebViewer", "open_viewer", "rerun_cli", "serve_web"]
+__all__ = ["WebViewer", "open_viewer", "optimized_copy", "rerun_cli", "serve_web"]
 
 LOOPBACK = "127.0.0.1"
 SERVE_TIMEOUT_S = 30.0
 """How long :func:`serve_web` waits for rerun to say where it listens."""
+OPTIMIZE_TIMEOUT_S = 120.0
+"""Upper bound on ``rerun rrd optimize`` of one recording."""
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _WEB_LINE = re.compile(r"Hosting a web-viewer at (http://[^\s]+) - connect at (http://\S+)")
@@ -65,12 +68,18 @@ class WebViewer:
     grpc_addr: str
     process: subprocess.Popen[str]
     log_lines: list[str] = field(default_factory=list)
+    served: Path | None = None
+    """The file served: the recording itself, or its optimized copy (removed by :meth:`stop`)."""
+    _tmp: tempfile.TemporaryDirectory[str] | None = None
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Terminate the server and the processes it started (its own process group:
         ``.venv/bin/rerun`` is a Python launcher that runs the rerun binary as a child):
-        SIGTERM, then SIGKILL after ``timeout_s``; idempotent."""
+        SIGTERM, then SIGKILL after ``timeout_s``; remove the optimized copy; idempotent."""
         _stop_group(self.process, timeout_s)
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
 
     def __enter__(self) -> WebViewer:
         return self
@@ -110,16 +119,60 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
-def serve_web(path: str | os.PathLike[str], *, web_port: int = 0, grpc_port: int = 0) -> WebViewer:
+def optimized_copy(path: Path, out_dir: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> Path:
+    """``rerun rrd optimize --profile live``: the recording with its chunks compacted (the
+    recorder writes one chunk per entity per telemetry batch, ~100 a second; a viewer
+    ingests a few per frame, and a software-rendered frame is slow), blueprint and rows
+    unchanged. Raises ``RuntimeError`` with rerun's output if it fails."""
+    out = out_dir / path.name
+    res = subprocess.run(
+        [*rerun_cli(), "rrd", "optimize", "--profile", "live", str(path), "-o", str(out)],
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+    if res.returncode != 0 or not out.is_file():
+        tail = _ANSI.sub("", res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"rerun rrd optimize {path.name} failed: {tail[0]}")
+    return out
+
+
+def serve_web(
+    path: str | os.PathLike[str], *, web_port: int = 0, grpc_port: int = 0, optimize: bool = True
+) -> WebViewer:
     """Serve ``path`` in rerun's web viewer on 127.0.0.1 and return once it listens.
 
-    Ports 0 (the default) let the OS pick free ones. Raises ``FileNotFoundError`` for a
-    missing file and ``RuntimeError`` (with rerun's last output) if the server exits or
-    does not report its addresses within :data:`SERVE_TIMEOUT_S`.
+    Ports 0 (the default) let the OS pick free ones. ``optimize``: serve a copy with its
+    chunks compacted (:func:`optimized_copy`, a temporary file removed by
+    :meth:`WebViewer.stop`); a file that cannot be optimized (a torn tail) is served as it
+    is. Raises ``FileNotFoundError`` for a missing file and ``RuntimeError`` (with rerun's
+    last output) if the server exits or does not report its addresses within
+    :data:`SERVE_TIMEOUT_S`.
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"recording {p}: no such file")
+    tmp: tempfile.TemporaryDirectory[str] | None = None
+    served = p
+    if optimize:
+        tmp = tempfile.TemporaryDirectory(prefix="saroa-replay-")
+        try:
+            served = optimized_copy(p, Path(tmp.name))
+        except (OSError, RuntimeError, subprocess.SubprocessError):
+            served = p
+    try:
+        viewer = _serve(served, web_port, grpc_port)
+    except BaseException:
+        if tmp is not None:
+            tmp.cleanup()
+        raise
+    viewer.served, viewer._tmp = served, tmp
+    return viewer
+
+
+def _serve(p: Path, web_port: int, grpc_port: int) -> WebViewer:
     args = [
         *rerun_cli(),
         "--serve-web",
