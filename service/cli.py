@@ -11,20 +11,72 @@ from typing import Annotated, Any, NoReturn
 import numpy as np
 import typer
 
+from safety.config import CONTROL_RATE_HZ, TIP_SPEED_MAX_MM_S
 from service.planning_job import BadInput, PlanningContext, parse_point_mm, plan_between
 
+# rich_markup_mode=None: click's help, where a flag shows as a flag (``--json``), not as
+# ``--json <bool>`` (typer's rich help prints a metavar for every option)
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    rich_markup_mode=None,
     help="Saroa trajectory service: plan, time, stream and guard the holder arm.",
 )
-scene_app = typer.Typer(no_args_is_help=True, help="Inspect scenes.")
+scene_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Inspect scenes.")
 app.add_typer(scene_app, name="scene")
+
+#: ``saroa run``'s exit code when the safety monitor stopped the motion (2: bad input).
+EXIT_STOPPED_BY_SAFETY = 3
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"saroa {version('saroa-trajectory')}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
+) -> None:
+    """Saroa trajectory service: plan, time, stream and guard the holder arm."""
+    del version
+
+
+def human(value: object, digits: int = 2) -> str:
+    """A value for people: floats rounded (``10.14``), None as ``-``."""
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}" if math.isfinite(value) else str(value)
+    if isinstance(value, list | tuple):
+        return ", ".join(human(v, digits) for v in value)
+    return str(value)
+
+
+def status_line(status: str, reason: str | None, extra: str = "") -> str:
+    """``status: reason extra``, without repeating the status word (``accepted: accepted``)
+    or printing a missing reason."""
+    r = (reason or "").strip()
+    if r.lower() == status.lower():
+        r = ""
+    elif r.lower().startswith(status.lower() + ":"):
+        r = r[len(status) + 1 :].strip()
+    text = f"{status}: {r}" if r else status
+    return f"{text} {extra}".strip()
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print a one-line reason to stderr and exit."""
-    typer.echo(f"error: {message}", err=True)
+    text = "; ".join(line.strip() for line in message.splitlines() if line.strip())
+    typer.echo(f"error: {text.removeprefix('error: ')}", err=True)
     raise typer.Exit(code)
 
 
@@ -74,6 +126,9 @@ def plan(
         report = plan_between(ctx, start_mm, goal_mm, planner, seed)
     except BadInput as exc:
         fail(str(exc))
+    from planning.timing import time_parameterize, trajectory_json
+
+    traj = time_parameterize(report.result.q_rad, ctx.robot, ctx.kin) if report.result.ok else None
     res = report.result
     if res.status.value in (
         "invalid_input",
@@ -84,10 +139,13 @@ def plan(
     ):
         fail(res.reason)
     out = report.to_json(ctx)
+    out["trajectory"] = None if traj is None else trajectory_json(traj)
     if as_json:
         emit_json(out)
     else:
         typer.echo(f"{res.status.value}: {res.reason}")
+        if traj is not None:
+            typer.echo(f"trajectory {traj.status.value}: {traj.reason}")
         typer.echo(
             f"planner {res.planner}, scene {ctx.scene.name}, "
             f"build {report.build_time_s * 1e3:.0f} ms, query {report.planning_time_s * 1e3:.1f} ms"
@@ -102,22 +160,34 @@ def plan(
             typer.echo(f"joint range (deg): {rng}")
             clear = ", ".join(f"{k} {v:.1f}" for k, v in m["min_clearance_mm"].items())
             typer.echo(f"min clearance (mm): {clear}")
-    if not res.ok:
+    if not res.ok or (traj is not None and not traj.ok):
         raise typer.Exit(1)
 
 
 @scene_app.command("export")
 def scene_export(
     name: Annotated[str, typer.Argument(help="scene name or file")],
-    as_json: Annotated[bool, typer.Option("--json", help="print JSON (the default)")] = True,
+    as_json: Annotated[
+        bool, typer.Option("--json/--no-json", help="print JSON (the default), or a summary")
+    ] = True,
 ) -> None:
-    """Print a scene's primitives, port and base pose as JSON."""
+    """Print a scene's primitives, port and base pose (JSON, or a summary for people)."""
     try:
         ctx = PlanningContext.open(name)
     except BadInput as exc:
         fail(str(exc))
-    del as_json
-    emit_json(ctx.scene.export())
+    d: dict[str, Any] = dict(ctx.scene.export())
+    if as_json:
+        emit_json(d)
+        return
+    typer.echo(f"scene {ctx.scene.name}: port at ({human(d.get('port_mm'), 1)}) mm")
+    for prim in d.get("primitives", []):
+        kind = prim.get("kind") or prim.get("type") or "primitive"
+        size = prim.get("radii_mm")
+        typer.echo(
+            f"  {prim.get('name', '?')}: {kind}"
+            + (f", radii ({human(size, 1)}) mm" if size is not None else "")
+        )
 
 
 @app.command()
@@ -148,7 +218,7 @@ def run(
     scene: SceneOpt = "bladder",
     start: Annotated[str | None, typer.Option(help="start tip X,Y,Z mm")] = None,
     goal: Annotated[str | None, typer.Option(help="goal tip X,Y,Z mm")] = None,
-    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = 250.0,
+    rate: Annotated[float, typer.Option("--rate", help="control rate, Hz")] = CONTROL_RATE_HZ,
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
     inject: Annotated[
         str | None,
@@ -157,10 +227,14 @@ def run(
     inject_at: Annotated[float, typer.Option("--inject-at", help="seconds into the motion")] = 1.0,
     interface: Annotated[str, typer.Option(help="python-can interface")] = "virtual",
     channel: Annotated[str | None, typer.Option(help="CAN channel (socketcan: vcan0)")] = None,
-    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = 20.0,
+    tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = TIP_SPEED_MAX_MM_S,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
-    """Plan, time and stream to the arm (the in-process simulated arm by default)."""
+    """Plan, time and stream through the control process (by default to the simulated arm,
+    in a process of its own).
+
+    Exit code 0 when the motion succeeded, 3 when the safety monitor stopped it, 2 for bad
+    input, 1 for any other failure."""
     from service.run_job import Fault
     from service.run_job import run as run_job
 
@@ -194,6 +268,7 @@ def run(
             interface=interface,
             channel=channel,
             tip_speed_max_mm_s=tip_speed,
+            scene_arg=scene,
         )
     except BadInput as exc:
         fail(str(exc))
@@ -203,7 +278,7 @@ def run(
     if as_json:
         emit_json(data)
     else:
-        typer.echo(f"{data['status']}: {data.get('reason', '')}")
+        typer.echo(status_line(str(data["status"]), data.get("reason")))
         for key in (
             "planned_duration_s",
             "achieved_duration_s",
@@ -212,11 +287,13 @@ def run(
             "trajectory_setpoints_after_trip",
             "stop_ramp_setpoints",
         ):
-            if key in data:
-                typer.echo(f"  {key}: {data[key]}")
+            if data.get(key) is not None:
+                typer.echo(f"  {key}: {human(data[key])}")
         if data.get("safety_event"):
             typer.echo(f"  safety event: {data['safety_event']['reason']}")
-    if data["status"] not in ("succeeded", "stopped_by_safety"):
+    if data["status"] == "stopped_by_safety":
+        raise typer.Exit(EXIT_STOPPED_BY_SAFETY)
+    if data["status"] != "succeeded":
         raise typer.Exit(1)
 
 
@@ -242,34 +319,130 @@ def sim_arm(ctx: typer.Context) -> None:
     raise typer.Exit(sim_main(list(ctx.args)))
 
 
-client_app = typer.Typer(no_args_is_help=True, help="Talk to a running saroa serve.")
+client_app = typer.Typer(
+    no_args_is_help=True, rich_markup_mode=None, help="Talk to a running saroa serve."
+)
 app.add_typer(client_app, name="client")
-ConnectOpt = Annotated[str, typer.Option("--connect", help="service endpoint")]
-PrefixOpt = Annotated[str, typer.Option("--key-prefix", help="key prefix")]
+ConnectOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--connect",
+        help="service (or router) endpoint; default: the --zenoh-config's, else tcp/127.0.0.1:7447",
+    ),
+]
+PrefixOpt = Annotated[str, typer.Option("--key-prefix", help="the service's key prefix")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print the reply as one JSON object")]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        help="a client zenoh config (json5): TLS keys and endpoints, e.g. operator.json5 "
+        "from saroa security init",
+    ),
+]
+VelOpt = Annotated[float, typer.Option(help="fraction of the joints' velocity limits (0, 1]")]
+AccOpt = Annotated[float, typer.Option(help="fraction of the joints' acceleration limits (0, 1]")]
 
 
 @app.command()
 def serve(
-    config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
+    config: Annotated[
+        list[Path] | None,
+        typer.Option("--config", help="TOML settings file; repeat to layer (later wins)"),
+    ] = None,
     listen: Annotated[str | None, typer.Option("--listen", help="zenoh endpoint")] = None,
-    print_config: Annotated[bool, typer.Option(help="print the settings and exit")] = False,
+    data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--data-dir",
+            help="the folder for the journal, recordings and lock "
+            "(default $XDG_STATE_HOME/saroa, i.e. ~/.local/state/saroa)",
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool, typer.Option("--print-config", help="print the settings and exit")
+    ] = False,
 ) -> None:
-    """Run the plan-and-execute service until SIGTERM/SIGINT (then a controlled stop)."""
-    import logging
+    """Run the plan-and-execute service until SIGTERM/SIGINT (then a controlled stop).
 
-    from service.server import serve_forever
+    Logs one line per request and per operation outcome on stderr; exits within 2 s of
+    SIGTERM. A second serve on the same data folder exits 1 at once."""
+    from service.serve_main import serve as serve_main
+    from service.serve_main import setup_logging
     from service.settings import load_settings
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging()
     try:
-        settings = load_settings(config, listen=listen)
+        settings = load_settings(config, listen=listen, data_dir=data_dir)
     except ValueError as exc:
-        fail(str(exc).splitlines()[0] if str(exc) else repr(exc))
+        fail(str(exc) or repr(exc))
     if print_config:
         typer.echo(settings.model_dump_json(indent=2))
         return
-    raise typer.Exit(serve_forever(settings))
+    raise typer.Exit(serve_main(settings))
+
+
+security_app = typer.Typer(
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="A deployment's certificates, access rules and zenoh configs.",
+)
+app.add_typer(security_app, name="security")
+
+
+@security_app.command("init")
+def security_init(
+    folder: Annotated[Path, typer.Argument(help="the folder to write (created, mode 0700)")],
+    key_prefix: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--key-prefix",
+            help="a service's key prefix; repeat for several arms (needs --router)",
+        ),
+    ] = None,
+    router: Annotated[
+        str | None,
+        typer.Option(
+            help="services and clients meet at a zenoh router at this endpoint "
+            "(e.g. tls/localhost:7447), which enforces the rules; writes router.json5",
+        ),
+    ] = None,
+    listen: Annotated[
+        str | None,
+        typer.Option(help="without a router: the service's listener (tls/localhost:7447)"),
+    ] = None,
+    host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--host",
+            help="a name or address the service/router is reached at (certificate SAN); "
+            "repeat; default localhost and 127.0.0.1",
+        ),
+    ] = None,
+    days: Annotated[int, typer.Option(help="certificate lifetime, days")] = 365,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing CA")] = False,
+) -> None:
+    """Write a CA, certificates for the service, an operator and an observer, and the
+    matching configs: serve.toml (saroa serve --config), operator.json5 and observer.json5
+    (saroa client --zenoh-config)."""
+    from service.security import init_security
+
+    try:
+        res = init_security(
+            folder,
+            key_prefixes=key_prefix or ["saroa/arm1"],
+            router=router,
+            listen=listen,
+            hosts=host or ["localhost", "127.0.0.1"],
+            days=days,
+            force=force,
+        )
+    except (ValueError, FileExistsError) as exc:
+        fail(str(exc))
+    for p in res.files:
+        if p.suffix in (".toml", ".json5"):
+            typer.echo(str(p))
+    typer.echo(f"keys are owner-only; keep {folder / 'ca.key'} offline once done")
 
 
 @app.command()
@@ -278,6 +451,36 @@ def schema() -> None:
     from service.api import json_schemas
 
     emit_json(json_schemas())
+
+
+@app.command("journal")
+def journal_cmd(
+    journal: Annotated[
+        Path | None,
+        typer.Option("--journal", help="the journal file (default: the settings' journal_path)"),
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="TOML settings file")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """List the journal's operations: start, end, result and reason (interrupted included)."""
+    from service.journal import JournalError, journal_report
+
+    if journal is None:
+        from service.settings import load_settings
+
+        try:
+            journal = load_settings(config).journal_path
+        except ValueError as exc:
+            fail(str(exc).splitlines()[0] if str(exc) else repr(exc))
+    try:
+        report = journal_report(journal)
+    except JournalError as exc:
+        fail(str(exc))
+    if as_json:
+        emit_json(report.to_json())
+    else:
+        for line in report.lines():
+            typer.echo(line)
 
 
 @app.command()
@@ -349,13 +552,16 @@ def _serve_replay(file: Path, serve_web: Any) -> None:
                 fail(f"rerun --serve-web exited with code {server.process.returncode}", 1)
 
 
-def _client(connect: str, prefix: str) -> Any:
+def _client(connect: str | None, prefix: str, zenoh_config: Path | None = None) -> Any:
     from service.client import SaroaClient
+    from service.zenoh_edge import ZenohConfigError
 
     try:
-        return SaroaClient(connect, key_prefix=prefix)
-    except RuntimeError as exc:
+        return SaroaClient(connect, key_prefix=prefix, zenoh_config=zenoh_config)
+    except ZenohConfigError as exc:
         fail(str(exc))
+    except RuntimeError as exc:
+        fail(str(exc), code=1)
 
 
 def _target(tip: str | None, joints: str | None, label: str) -> Any:
@@ -386,6 +592,7 @@ def _plan_request(
     vel: float,
     acc: float,
     plan_only: bool = False,
+    include_trajectory: bool = False,
 ) -> Any:
     from pydantic import ValidationError
 
@@ -403,6 +610,7 @@ def _plan_request(
             velocity_scaling=vel,
             acceleration_scaling=acc,
             plan_only=plan_only,
+            include_trajectory=include_trajectory,
         )
     except ValidationError as exc:
         e = exc.errors()[0]
@@ -416,22 +624,33 @@ def client_plan(
     start: Annotated[str | None, typer.Option(help="start tip (default: measured)")] = None,
     scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
-    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
-    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
+    trajectory: Annotated[
+        bool, typer.Option("--trajectory", help="the reply carries the timed trajectory")
+    ] = False,
 ) -> None:
     """Plan (and time) a move; prints the plan id."""
     from service.client import ServiceError
 
     try:
         req = _plan_request(
-            scene, start, goal, goal_joints, planner, velocity_scaling, acceleration_scaling
+            scene,
+            start,
+            goal,
+            goal_joints,
+            planner,
+            velocity_scaling,
+            acceleration_scaling,
+            include_trajectory=trajectory,
         )
     except BadInput as exc:
         fail(str(exc))
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             resp = c.plan(req)
         except ServiceError as exc:
@@ -439,23 +658,56 @@ def client_plan(
     if as_json:
         typer.echo(resp.model_dump_json())
     else:
-        typer.echo(
-            f"{resp.status}: {resp.reason}; plan_id {resp.plan_id}; "
-            f"duration {resp.duration_s} s; planning {resp.planning_time_s * 1e3:.0f} ms"
-        )
+        extra = [f"planning {resp.planning_time_s * 1e3:.0f} ms"]
+        if resp.plan_id:
+            extra.insert(0, f"plan_id {resp.plan_id}")
+        if resp.duration_s is not None:
+            extra.insert(1, f"duration {human(resp.duration_s)} s")
+        typer.echo(status_line(resp.status, resp.reason) + "; " + "; ".join(extra))
+        if resp.trajectory is not None:
+            typer.echo(f"trajectory {resp.trajectory['status']}: {resp.trajectory['reason']}")
     if resp.status != "success":
         raise typer.Exit(1)
 
 
 def _echo_accepted(resp: Any, as_json: bool) -> NoReturn:
     """Print an ``ExecuteResponse`` (JSON, or one line) and exit 0 if it was accepted."""
-    typer.echo(
-        resp.model_dump_json()
-        if as_json
-        else f"{'accepted' if resp.accepted else 'rejected'}: {resp.reason} "
-        f"{resp.operation_id or ''}"
-    )
+    status = "accepted" if resp.accepted else "rejected"
+    op = f"(operation {resp.operation_id})" if resp.operation_id else ""
+    typer.echo(resp.model_dump_json() if as_json else status_line(status, resp.reason, op))
     raise typer.Exit(0 if resp.accepted else 1)
+
+
+def _follow_display(bar: Any, task: Any, label: str) -> Any:
+    """A progress callback: the bar's fraction, and PAUSED while the operation is paused."""
+
+    def on_update(u: Any) -> None:
+        if u.phase == "paused":
+            bar.update(task, description="PAUSED", completed=u.progress)
+        elif u.phase == "resumed":
+            bar.update(task, description=label, completed=u.progress)
+        else:
+            bar.update(task, completed=u.progress)
+
+    return on_update
+
+
+def _echo_final(final: Any, fallback_reason: str, suffix: str = "") -> None:
+    """The final result, its main metrics rounded for people, and the recording's path."""
+    if final is None:
+        typer.echo(status_line("rejected", fallback_reason))
+        return
+    typer.echo(status_line(final.result or "finished", final.reason) + suffix)
+    m = final.metrics or {}
+    shown = [
+        f"{k}: {human(m[k])}"
+        for k in sorted(m)
+        if k.endswith(("_s", "_mm", "_deg", "_rad")) and isinstance(m[k], int | float)
+    ]
+    if shown:
+        typer.echo("  " + "; ".join(shown))
+    if m.get("recording"):
+        typer.echo(f"  recording: {m['recording']}")
 
 
 @client_app.command("execute")
@@ -465,12 +717,15 @@ def client_execute(
     goal_joints: Annotated[str | None, typer.Option(help="goal joints, 5 rad")] = None,
     scene: Annotated[str, typer.Option(help="scene name")] = "bladder",
     planner: Annotated[str, typer.Option(help="joint or position")] = "joint",
-    velocity_scaling: Annotated[float, typer.Option()] = 1.0,
-    acceleration_scaling: Annotated[float, typer.Option()] = 1.0,
-    preempt: Annotated[bool, typer.Option(help="stop a running operation first")] = False,
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    preempt: Annotated[
+        bool, typer.Option("--preempt", help="stop a running operation first")
+    ] = False,
     wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Execute a stored plan or an inline plan request."""
@@ -488,14 +743,14 @@ def client_execute(
         req = api.ExecuteRequest(plan_id=plan_id, plan=plan, preempt=preempt)
     except (BadInput, ValueError) as exc:
         fail(str(exc).splitlines()[0])
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             if not wait:
                 _echo_accepted(c.execute(req), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("executing", total=1.0)
                 resp, final = c.execute_and_wait(
-                    req, on_progress=lambda u: bar.update(task, completed=u.progress)
+                    req, on_progress=_follow_display(bar, task, "executing")
                 )
         except ServiceError as exc:
             fail(str(exc), code=1)
@@ -503,17 +758,16 @@ def client_execute(
     if as_json:
         emit_json(out)
     else:
-        typer.echo(
-            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
-        )
+        _echo_final(final, resp.reason)
     raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
 
 
 @client_app.command("recover")
 def client_recover(
     wait: Annotated[bool, typer.Option("--wait", help="follow to the end")] = False,
-    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    connect: ConnectOpt = None,
     key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """After a stop left the forceps axis off the port (reset refused with the pivot error):
@@ -522,14 +776,14 @@ def client_recover(
 
     from service.client import ServiceError
 
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             if not wait:
                 _echo_accepted(c.recover(), as_json)
             with Progress(disable=as_json, transient=True) as bar:
                 task = bar.add_task("realigning", total=1.0)
                 resp, final = c.recover_and_wait(
-                    on_progress=lambda u: bar.update(task, completed=u.progress)
+                    on_progress=_follow_display(bar, task, "realigning")
                 )
             state = c.state()
         except ServiceError as exc:
@@ -542,18 +796,17 @@ def client_recover(
     if as_json:
         emit_json(out)
     else:
-        typer.echo(
-            f"{final.result if final else 'rejected'}: {final.reason if final else resp.reason}"
-            f" ({state.operating_state}: {state.reason})"
-        )
+        _echo_final(final, resp.reason, f" ({status_line(state.operating_state, state.reason)})")
     aligned = final is not None and final.result == "succeeded"
     raise typer.Exit(0 if aligned and state.operating_state == "ENABLED" else 1)
 
 
-def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
+def _command(
+    name: str, connect: str | None, key_prefix: str, as_json: bool, zenoh_config: Path | None
+) -> None:
     from service.client import ServiceError
 
-    with _client(connect, key_prefix) as c:
+    with _client(connect, key_prefix, zenoh_config) as c:
         try:
             resp = c.state() if name == "state" else c.command(name)
         except ServiceError as exc:
@@ -561,20 +814,23 @@ def _command(name: str, connect: str, key_prefix: str, as_json: bool) -> None:
     if as_json:
         typer.echo(resp.model_dump_json())
     elif name == "state":
-        typer.echo(f"{resp.operating_state}: {resp.reason}")
+        typer.echo(status_line(resp.operating_state, resp.reason))
     else:
-        typer.echo(f"{'ok' if resp.ok else 'refused'}: {resp.reason} ({resp.operating_state})")
+        typer.echo(
+            status_line("ok" if resp.ok else "refused", resp.reason, f"({resp.operating_state})")
+        )
     if name != "state" and not resp.ok:
         raise typer.Exit(1)
 
 
 def _register(name: str, doc: str) -> None:
     def cmd(
-        connect: ConnectOpt = "tcp/127.0.0.1:7447",
+        connect: ConnectOpt = None,
         key_prefix: PrefixOpt = "saroa/arm1",
+        zenoh_config: ZenohConfigOpt = None,
         as_json: JsonOpt = False,
     ) -> None:
-        _command(name, connect, key_prefix, as_json)
+        _command(name, connect, key_prefix, as_json, zenoh_config)
 
     cmd.__doc__ = doc
     client_app.command(name)(cmd)
@@ -589,8 +845,205 @@ for _name, _doc in (
     ("disable", "Disable the drives."),
     ("reset", "Clear a latched safety fault (only if the arm is clean and at rest)."),
     ("state", "Print the service's state snapshot."),
+    ("hold", "Stop any motion along its path (controlled) and hold (CRTK hold)."),
 ):
     _register(_name, _doc)
+
+
+def _floats(text: str, label: str, n: tuple[int, ...]) -> tuple[float, ...]:
+    """Comma-separated finite numbers, ``n`` of them (one of the allowed counts)."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise BadInput(f"{label}: expected comma-separated numbers, got {text!r}") from None
+    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
+        counts = " or ".join(str(k) for k in n)
+        raise BadInput(f"{label}: expected {counts} finite numbers, got {text!r}")
+    return vals
+
+
+def _run_motion(
+    name: str,
+    req: Any,
+    wait: bool,
+    connect: str | None,
+    key_prefix: str,
+    zenoh_config: Path | None,
+    as_json: bool,
+) -> None:
+    """Send a CRTK motion; with ``wait``, follow it to its final (PAUSED shown)."""
+    from rich.progress import Progress
+
+    from service.client import ServiceError
+
+    with _client(connect, key_prefix, zenoh_config) as c:
+        try:
+            if not wait:
+                _echo_accepted(c.motion(name, req), as_json)
+            with Progress(disable=as_json, transient=True) as bar:
+                task = bar.add_task(name, total=1.0)
+                resp, final = c.motion_and_wait(
+                    name, req, on_progress=_follow_display(bar, task, name)
+                )
+        except ServiceError as exc:
+            fail(str(exc), code=1)
+    if as_json:
+        emit_json({name: resp.model_dump(), "final": final.model_dump() if final else None})
+    else:
+        _echo_final(final, resp.reason)
+    raise typer.Exit(0 if final is not None and final.result == "succeeded" else 1)
+
+
+WaitOpt = Annotated[bool, typer.Option("--wait", help="follow the operation to its end")]
+PreemptOpt = Annotated[bool, typer.Option("--preempt", help="stop a running operation first")]
+
+
+@client_app.command("move")
+def client_move(
+    tip: Annotated[
+        str | None, typer.Option(help="tip goal X,Y,Z, mm, patient frame (move_cp)")
+    ] = None,
+    joints: Annotated[
+        str | None,
+        typer.Option(help="joint goal q1,q2,q3 (or all five on the pivot), rad (move_jp)"),
+    ] = None,
+    relative: Annotated[
+        bool,
+        typer.Option(
+            "--relative",
+            help="the goal is an increment from where the arm is "
+            "(move_cr: tip mm; move_jr: q1,q2,q3 rad)",
+        ),
+    ] = False,
+    velocity_scaling: VelOpt = 1.0,
+    acceleration_scaling: AccOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Move the forceps (CRTK move_cp / move_cr / move_jp / move_jr), planned around the
+    organs from the measured state."""
+    from service import crtk
+
+    common: dict[str, Any] = dict(
+        velocity_scaling=velocity_scaling,
+        acceleration_scaling=acceleration_scaling,
+        preempt=preempt,
+    )
+    try:
+        if (tip is None) == (joints is None):
+            raise BadInput("give exactly one of --tip and --joints")
+        req: Any
+        if tip is not None:
+            p = _floats(tip, "--tip", (3,))
+            name = "move_cr" if relative else "move_cp"
+            req = (
+                crtk.MoveCrRequest.model_validate({"delta_mm": p, **common})
+                if relative
+                else crtk.MoveCpRequest.model_validate({"tip_mm": p, **common})
+            )
+        else:
+            assert joints is not None
+            if relative:
+                q = _floats(joints, "--joints", (3,))
+                name, req = "move_jr", crtk.MoveJrRequest.model_validate({"delta_rad": q, **common})
+            else:
+                q = _floats(joints, "--joints", (3, 5))
+                name = "move_jp"
+                req = crtk.MoveJpRequest.model_validate({"joints_rad": list(q), **common})
+    except (BadInput, ValueError) as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion(name, req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("insert")
+def client_insert(
+    mm: Annotated[
+        float, typer.Option("--mm", help="along the forceps axis, mm (negative retracts)")
+    ],
+    velocity_scaling: VelOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Insert (or retract) the forceps along its axis: a straight move of the tip along the
+    shaft, checked like any trajectory."""
+    from service import crtk
+
+    try:
+        req = crtk.InsertRequest(depth_mm=mm, velocity_scaling=velocity_scaling, preempt=preempt)
+    except ValueError as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion("insert", req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("home")
+def client_home(
+    pose: Annotated[str, typer.Option(help="the scene's named pose: start or goal")] = "start",
+    velocity_scaling: VelOpt = 1.0,
+    preempt: PreemptOpt = False,
+    wait: WaitOpt = False,
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Move to a named pose of the scene the arm is docked for (planned, as any move)."""
+    from service import crtk
+
+    try:
+        req = crtk.HomeRequest(pose=pose, velocity_scaling=velocity_scaling, preempt=preempt)  # type: ignore[arg-type]
+    except ValueError as exc:
+        fail(str(exc).splitlines()[0])
+    _run_motion("home", req, wait, connect, key_prefix, zenoh_config, as_json)
+
+
+@client_app.command("jog")
+def client_jog(
+    connect: ConnectOpt = None,
+    key_prefix: PrefixOpt = "saroa/arm1",
+    zenoh_config: ZenohConfigOpt = None,
+) -> None:
+    """Drive the tip from the keyboard (servo_cr at 50 Hz while a key is held): arrows move
+    it, i/o insert/retract, +/- speed, space holds, ! is an emergency stop, q quits."""
+    import numpy as np
+
+    from service.client import ServiceError
+    from service.jog import run_jog
+
+    with _client(connect, key_prefix, zenoh_config) as c:
+
+        def send(inc: Any) -> str:
+            try:
+                return str(c.servo_cr((float(inc[0]), float(inc[1]), float(inc[2]))).reason)
+            except ServiceError as exc:
+                return str(exc)
+
+        def command(name: str) -> str:
+            try:
+                return str(c.command(name).reason)
+            except ServiceError as exc:
+                return str(exc)
+
+        def axis() -> Any:
+            try:
+                st = c.state()
+            except ServiceError:
+                return None
+            if st.tip_mm is None or st.port_mm is None:
+                return None
+            d = np.asarray(st.tip_mm) - np.asarray(st.port_mm)
+            n = float(np.linalg.norm(d))
+            return d / n if n > 0 else None
+
+        code = run_jog(send, command, axis)
+    raise typer.Exit(code)
 
 
 @app.command()

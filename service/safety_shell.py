@@ -14,22 +14,19 @@ import collections
 import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivers.base import DriveStatus, MeasuredState
-from drivers.canopen_driver import CanopenConfig
 from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
-from planning.timing import Trajectory
 from safety import checks
-from safety.config import SafetyLimits
+from safety.config import SafetyLimits, production_limits
 from safety.events import SafetyEvent, Severity
 from safety.monitor import Action, MonitorInputs, ResetResult, SafetyMonitor, Verdict
 from safety.stop_ramp import StopRamp, controlled_stop
-from service.planning_job import PlanningContext
 from service.streamer import (
     KIND_RAMP,
     KIND_TRAJECTORY,
@@ -37,6 +34,11 @@ from service.streamer import (
     GuardAction,
     GuardDecision,
 )
+
+if TYPE_CHECKING:  # the control process loads neither the timing (scipy) nor the planner
+    from drivers.canopen_driver import CanopenConfig
+    from planning.timing import Trajectory
+    from service.planning_job import PlanningContext
 
 FloatArray = NDArray[np.float64]
 
@@ -49,31 +51,19 @@ _ACTION = {
 
 
 def timing_limits(control_period_s: float, tip_speed_max_mm_s: float) -> SafetyLimits:
-    """Safety limits for a control period, with timing bounds this host can keep.
-
-    A Python loop on a shared 2-core machine stalls for 2-7 ms now and then (FIELD-NOTES),
-    and with the simulated arm in the same process its answers queue behind the same
-    interpreter; so the feedback watchdog is 6 periods but at least 40 ms, a cycle is
-    SOFT-late past 4 periods (at least 30 ms) and a warning past 2 periods. The driver's own
-    watchdog (50 ms) and the drives' SYNC-loss (50 ms) and host-heartbeat (0x1016, 250 ms)
-    reactions stand behind these. A following error must last 3 periods (at least 12 ms, as
-    at 250 Hz) before it trips: at 50 Hz a fixed 12 ms is less than one period, and any two
-    consecutive samples beyond the window would trip HARD.
-    """
-    return SafetyLimits(
-        control_period_s=control_period_s,
-        tip_speed_max_mm_s=tip_speed_max_mm_s,
-        following_error_timeout_s=max(3 * control_period_s, 0.012),
-        feedback_age_max_s=max(6 * control_period_s, 0.040),
-        deadline_warning_s=2 * control_period_s,
-        deadline_overrun_max_s=max(4 * control_period_s, 0.030),
-    )
+    """:func:`safety.config.production_limits` (their one home), under its former name."""
+    return production_limits(control_period_s, tip_speed_max_mm_s)
 
 
-def _stop_ramp(traj: Trajectory, k: int) -> StopRamp:
-    """The controlled stop from trajectory index ``k`` under the trajectory's own limits;
-    raises RuntimeError with the reason if there is none."""
-    qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+def _stop_ramp(traj: Any, k: int, qdd_max_rad_s2: FloatArray | None = None) -> StopRamp:
+    """The controlled stop from trajectory index ``k`` under ``qdd_max_rad_s2`` (5,), by
+    default the trajectory's own limits (``traj.limits_used``); ``traj`` is a ``Trajectory``
+    or anything with ``t_s``, ``q_rad``, ``qd_rad_s``, ``control_period_s``. Raises
+    RuntimeError with the reason if there is none."""
+    if qdd_max_rad_s2 is None:
+        qdd_max = np.asarray([lim.qdd_max_rad_s2 for lim in traj.limits_used], dtype=np.float64)
+    else:
+        qdd_max = np.asarray(qdd_max_rad_s2, dtype=np.float64)
     r = controlled_stop(traj, float(traj.t_s[min(k, len(traj.t_s) - 1)]), qdd_max)
     if not r.ok:
         raise RuntimeError(f"controlled stop ramp: {r.reason}")
@@ -118,6 +108,10 @@ class SafetyShell:
         self._prev_sp_qd: FloatArray | None = None
         self._lock = threading.RLock()
         self._motion = False
+        self._injected: list[SafetyEvent] = []
+        self.step_severity = 0
+        """The worst severity (0 none, 1 WARNING, 2 SOFT, 3 HARD) of the latest step's
+        findings: the loop's telemetry."""
 
     @classmethod
     def for_context(
@@ -189,6 +183,32 @@ class SafetyShell:
                 return None
             return self._on_feedback(measured, drive, None, clock(), 0.0)
 
+    def inject(self, event: SafetyEvent) -> None:
+        """A finding from outside the checks (an emergency stop, the service link lost),
+        added to the next feedback step, which is taken by the thread that owns the monitor
+        (the loop, or the idle watch), so the monitor's clock stays in order. Thread-safe.
+        Until then :attr:`latch_pending` says it is coming."""
+        with self._lock:
+            self._injected.append(event)
+
+    @property
+    def latch_pending(self) -> bool:
+        """The monitor is latched, or a SOFT/HARD finding waits for the next step."""
+        with self._lock:
+            return self.monitor.latched or any(e.severity >= Severity.SOFT for e in self._injected)
+
+    def geometry_mm(self, q_rad: FloatArray) -> tuple[float, float]:
+        """(pivot error, smallest clearance below the warning band or +inf), mm, of a
+        measured configuration (5,); NaN, NaN if it is not finite."""
+        q = [float(v) for v in q_rad]
+        if not all(math.isfinite(v) for v in q):
+            return math.nan, math.nan
+        m = checks.safety_model(self.kin, self.scene)
+        tip, wrist, d = m.arm.forward5(q)
+        pivot = m.arm.pivot_error_mm(wrist, d)
+        near = [v for _, v in m.clearance.below(tip, self.limits.organ_clearance_warning_mm, pivot)]
+        return float(pivot), float(min(near)) if near else math.inf
+
     # ------------------------------------------------------------------ CycleGuard
     def on_feedback(
         self,
@@ -221,6 +241,10 @@ class SafetyShell:
             lateness_s,
             prev_drive=self._prev_drive,
         )
+        if self._injected:
+            ev = [*ev, *self._injected]
+            self._injected = []
+        self.step_severity = 0
         self._prev_drive = drive
         if measured.ok:
             self._last_measured_q = np.asarray(measured.q_rad, dtype=np.float64)
@@ -262,6 +286,7 @@ class SafetyShell:
 
     def _decide(self, verdict: Verdict, *, send: bool) -> GuardDecision:
         for e in verdict.events:
+            self.step_severity = max(self.step_severity, int(e.severity))
             if e.severity >= Severity.WARNING:
                 self.events.append(e)
                 if self.on_event is not None:
@@ -279,19 +304,24 @@ class SafetyShell:
         return GuardDecision(action, send, reason, verdict.events)
 
     # ------------------------------------------------------------------ ramp and reports
-    def stop_ramp_for(self, traj: Trajectory) -> Callable[[int], FloatArray]:
-        """The controlled-stop ramp from trajectory index ``k`` (rows after the current one)."""
+    def stop_ramp_for(
+        self, traj: Any, qdd_max_rad_s2: FloatArray | None = None
+    ) -> Callable[[int], FloatArray]:
+        """The controlled-stop ramp from trajectory index ``k`` (rows after the current one),
+        within ``qdd_max_rad_s2`` (5,) (default: the trajectory's own limits)."""
 
         def ramp(k: int) -> FloatArray:
-            return np.asarray(_stop_ramp(traj, k).q_rad[1:])
+            return np.asarray(_stop_ramp(traj, k, qdd_max_rad_s2).q_rad[1:])
 
         return ramp
 
-    def stop_point(self, traj: Trajectory, k: int) -> tuple[float, FloatArray]:
+    def stop_point(
+        self, traj: Any, k: int, qdd_max_rad_s2: FloatArray | None = None
+    ) -> tuple[float, FloatArray]:
         """Where the controlled stop from trajectory index ``k`` comes to rest: the
         trajectory time ``tau`` (s) on the path, and the ramp's last setpoint (5,) rad (the
         same ramp as :meth:`stop_ramp_for`'s, recomputed: it is a pure function)."""
-        r = _stop_ramp(traj, k)
+        r = _stop_ramp(traj, k, qdd_max_rad_s2)
         return float(r.tau_s[-1]), np.asarray(r.q_rad[-1], dtype=np.float64)
 
     @property

@@ -1,6 +1,6 @@
 """The streaming loop: one setpoint per SYNC, vetted before it goes out, feedback every cycle.
 
-The loop runs inside the driver's SYNC cycle (``CanopenArmDriver.set_cycle_hook``): the SYNC
+The loop runs inside the driver's SYNC cycle (``ArmDriver.set_cycle_hook``): the SYNC
 source is the fixed-rate timer on absolute deadlines (a thread, or the kernel's broadcast
 manager on SocketCAN), and each setpoint set in cycle k goes out in the RPDOs of the same
 SYNC. There is no second timer to drift against the SYNC.
@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.base import DriveStatus, MeasuredState
+from drivers.base import ArmDriver, DriveStatus, MeasuredState
 
 FloatArray = NDArray[np.float64]
 
@@ -82,20 +82,6 @@ class CycleGuard(Protocol):
         ...
 
 
-class DriverLike(Protocol):
-    """What the loop needs of ``CanopenArmDriver``."""
-
-    def set_cycle_hook(self, hook: Callable[[float], None] | None) -> None: ...
-
-    def read_state(self) -> MeasuredState: ...
-
-    def drive_status(self) -> DriveStatus: ...
-
-    def send_setpoint(self, q_rad: Any, t_s: float) -> Any: ...
-
-    def quick_stop(self) -> Any: ...
-
-
 class Outcome(enum.Enum):
     """How an execution ended."""
 
@@ -115,6 +101,16 @@ class Phase(enum.Enum):
     SETTLING = "settling"
     DONE = "done"
 
+
+_REQUEST_OUTCOME = {
+    "pause": Outcome.PAUSED,
+    "cancel": Outcome.CANCELLED,
+    "stop": Outcome.STOPPED_BY_SAFETY,
+}
+
+_REQUESTED_STOPS = (Outcome.PAUSED, Outcome.CANCELLED, Outcome.SUCCEEDED)
+"""Stops a safety finding overrides (the same ramp goes on, the run ends stopped by safety):
+a pause's, a cancel's, and a subclass's own (the servo's deadman, ending ``SUCCEEDED``)."""
 
 RampFn = Callable[[int], FloatArray]
 """Given the trajectory index reached, the controlled-stop ramp's setpoints (K, 5)."""
@@ -179,7 +175,7 @@ class ExecutionResult:
     trip_cycle: int | None = None
     first_sync_index: int | None = None
     """Index (0-based, since the SYNC source started) of the SYNC sent with cycle 0, when the
-    source counts its cycles (``ThreadSyncSource.cycles``); the trip's SYNC is this plus
+    source counts its cycles (``ArmDriver.sync_cycles``); the trip's SYNC is this plus
     ``trip_cycle``. Lets a bus sniffer locate the trip by frame order, not by thread time."""
     trip_decision: GuardDecision | None = None
     trajectory_setpoints_after_trip: int = 0
@@ -191,7 +187,7 @@ class ExecutionResult:
     ran: with the trajectory it gives where on the path the arm came to rest."""
     cycles_skipped: int = 0
     """SYNCs during this run whose cycle the driver skipped because a newer SYNC echo was
-    already queued (``CanopenArmDriver.syncs_skipped``; kernel SYNC only): host stalls."""
+    already queued (``ArmDriver.syncs_skipped``; kernel SYNC only): host stalls."""
 
     def summary(self, q_traj_rad: FloatArray) -> dict[str, Any]:
         """Tracking error per joint, period jitter and late cycles, as plain data."""
@@ -283,25 +279,25 @@ def merge_summaries(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _syncs_skipped(driver: object) -> int:
-    """The driver's count of skipped SYNC cycles (0 for drivers without a kernel SYNC)."""
-    n = getattr(driver, "syncs_skipped", 0)
-    return n if isinstance(n, int) else 0
-
-
 class Execution:
     """One trajectory streamed through the driver's cycle hook.
 
     ``q_rad`` (K, 5) sampled at ``control_period_s``; ``ramp`` builds the controlled-stop
     ramp from the trajectory index reached. ``settle_tolerance_rad`` and ``settle_timeout_s``
-    decide when the arm is at the goal after the last setpoint. Thread-safe controls:
+    decide when the arm is at the goal after the last setpoint; ``extra_log_rows`` makes
+    the cycle log longer than the trajectory needs (a subclass that makes its setpoints as
+    it goes). Thread-safe controls:
     :meth:`cancel` (controlled stop), :meth:`pause` (the same stop, ending ``PAUSED``) and
     :meth:`estop` (quick stop).
+
+    Either :meth:`start` installs :meth:`cycle` as the driver's cycle hook (and the end
+    removes it), or a loop that owns the hook (the control process's) calls :meth:`cycle`
+    itself each SYNC until :attr:`done`.
     """
 
     def __init__(
         self,
-        driver: DriverLike,
+        driver: ArmDriver,
         guard: CycleGuard,
         q_rad: FloatArray,
         control_period_s: float,
@@ -310,6 +306,7 @@ class Execution:
         settle_tolerance_rad: float = 0.005,
         settle_timeout_s: float = 1.0,
         on_cycle: Callable[[int, float, FloatArray | None, MeasuredState], None] | None = None,
+        extra_log_rows: int = 0,
     ) -> None:
         self.driver = driver
         self.guard = guard
@@ -319,13 +316,14 @@ class Execution:
         self.settle_tol = settle_tolerance_rad
         self.settle_cycles = max(int(settle_timeout_s / control_period_s), 1)
         self.on_cycle = on_cycle
-        extra = self.settle_cycles + int(5.0 / control_period_s)
+        extra = self.settle_cycles + int(5.0 / control_period_s) + max(int(extra_log_rows), 0)
         self.log = CycleLog(self.q.shape[0] + extra)
         self.phase = Phase.RUNNING
         self.k = 0
         self._t0: float | None = None
         self._first_sync: int | None = None
-        self._skipped0 = _syncs_skipped(driver)
+        self._skipped0 = driver.syncs_skipped
+        self._owns_hook = False
         self._prev_cycle_s: float | None = None
         self._ramp: FloatArray | None = None
         self._ramp_i = 0
@@ -342,11 +340,24 @@ class Execution:
         self._stop_kind: Outcome | None = None
         self._stop_from: int | None = None
         self._estop: GuardDecision | None = None
+        self._end_reason: str | None = None
+        """Set by a subclass's own controlled stop that ends ``SUCCEEDED`` (a servo's
+        deadman): the reason the run ends with once the arm has settled."""
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
         """Install the cycle hook; the next SYNC sends the first setpoint."""
-        self.driver.set_cycle_hook(self._cycle)
+        self._owns_hook = True
+        self.driver.set_cycle_hook(self.cycle)
+
+    @property
+    def done(self) -> bool:
+        """The execution has ended (:attr:`result` is set)."""
+        return self.phase is Phase.DONE
+
+    @property
+    def _ramping(self) -> bool:
+        return self.phase is Phase.STOP_RAMP
 
     def cancel(self, reason: str = "cancelled by request") -> None:
         """Controlled stop along the path (thread-safe)."""
@@ -362,6 +373,12 @@ class Execution:
                 return False
             self._requests.append(("pause", reason))
             return True
+
+    def stop(self, reason: str) -> None:
+        """Controlled stop along the path for a safety reason from outside the loop (the
+        service link lost); ends ``STOPPED_BY_SAFETY`` (thread-safe)."""
+        with self._lock:
+            self._requests.append(("stop", reason))
 
     def estop(self, reason: str = "emergency stop requested") -> None:
         """Quick stop (thread-safe)."""
@@ -384,15 +401,14 @@ class Execution:
         return float(min(self.k / max(self.q.shape[0], 1), 1.0))
 
     # ------------------------------------------------------------------ the cycle
-    def _cycle(self, now_s: float) -> None:
+    def cycle(self, now_s: float) -> None:
+        """One control cycle at ``now_s`` (the SYNC's time): read, check, update, vet, write."""
         if self.phase is Phase.DONE:
             return
         if self._t0 is None:
             self._t0 = now_s
-            source = getattr(self.driver, "sync_source", None)
-            cycles = getattr(source, "cycles", None)
-            self._first_sync = cycles if isinstance(cycles, int) else None
-            self._skipped0 = _syncs_skipped(self.driver)
+            self._first_sync = self.driver.sync_cycles
+            self._skipped0 = self.driver.syncs_skipped
         i = self.log.n
         t_plan = self._t0 + i * self.period_s
         # lateness against the previous cycle's start plus one period (the SYNC source runs
@@ -412,15 +428,19 @@ class Execution:
                 self._estop = fb
             elif fb.action < GuardAction.CONTROLLED_STOP and self.phase is Phase.RUNNING:
                 fb = GuardDecision(GuardAction.CONTROLLED_STOP, True, reason)
-                self._stop_kind = Outcome.PAUSED if request == "pause" else Outcome.CANCELLED
-            elif request == "cancel" and self._stop_kind is Outcome.PAUSED:
-                # cancelled while its pause ramp runs: the same ramp, but it ends the run
+                self._stop_kind = _REQUEST_OUTCOME[request]
+            elif request == "stop" and self._stop_kind in _REQUESTED_STOPS:
+                # a safety stop while a requested ramp runs: the same ramp, ending stopped
+                self._stop_kind = Outcome.STOPPED_BY_SAFETY
+                self._trip = (i, GuardDecision(GuardAction.CONTROLLED_STOP, True, reason))
+            elif request == "cancel" and self._stop_kind in (Outcome.PAUSED, Outcome.SUCCEEDED):
+                # cancelled while its pause (or deadman) ramp runs: the same ramp, but it
+                # ends the run cancelled
                 self._stop_kind = Outcome.CANCELLED
-                if self._trip is not None:
-                    self._trip = (
-                        self._trip[0],
-                        GuardDecision(GuardAction.CONTROLLED_STOP, True, reason),
-                    )
+                self._trip = (
+                    self._trip[0] if self._trip is not None else i,
+                    GuardDecision(GuardAction.CONTROLLED_STOP, True, reason),
+                )
         if fb.action is GuardAction.QUICK_STOP:
             self._quick_stop(fb, i, measured, t_plan, now_s, late)
             return
@@ -429,7 +449,9 @@ class Execution:
         elif fb.action is GuardAction.CONTROLLED_STOP:
             self._safety_during_stop(fb, i)
 
-        sp, kind = self._next_setpoint()
+        sp, kind = self._next_setpoint(i, now_s)
+        if self.done:  # its own stop failed: quick-stopped, already logged
+            return
         if sp is not None:
             dec = self.guard.on_setpoint(sp, self._last_sent, self.period_s, now_s)
             if not dec.send or dec.action is GuardAction.QUICK_STOP:
@@ -454,14 +476,49 @@ class Execution:
         if self.phase is Phase.SETTLING:
             self._settle(measured)
 
-    def _next_setpoint(self) -> tuple[FloatArray | None, int]:
+    def _running_setpoint(self, i: int, now_s: float) -> tuple[FloatArray | None, int]:
+        """The next setpoint while RUNNING (cycle ``i`` at ``now_s``): the trajectory's next
+        row. A subclass that makes its setpoints as it goes (the servo) overrides this; it
+        may start its own stop (:meth:`_begin_own_stop`) and return the ramp's first row."""
+        del i, now_s
+        sp = self.q[self.k]
+        self.k += 1
+        if self.k >= self.q.shape[0]:
+            self.phase = Phase.SETTLING
+        return sp, KIND_TRAJECTORY
+
+    def _begin_own_stop(self, reason: str) -> bool:
+        """A controlled stop (the ramp of ``ramp_fn``) that is neither a request nor a trip:
+        the run ends ``SUCCEEDED`` with ``reason`` once settled (a servo's deadman). False if
+        the ramp could not be made (the run was quick-stopped instead)."""
+        self._stop_kind = Outcome.SUCCEEDED
+        self._end_reason = reason
+        self._stop_from = max(self.k - 1, 0)
+        try:
+            ramp = np.asarray(self.ramp_fn(self._stop_from), dtype=np.float64)
+        except Exception as exc:  # a broken ramp must still stop the arm
+            self._quick_stop(
+                GuardDecision(GuardAction.QUICK_STOP, False, f"stop ramp failed: {exc!r}"),
+                self.log.n,
+                None,
+                float("nan"),
+                float("nan"),
+                float("nan"),
+            )
+            return False
+        self._ramp = ramp.reshape(-1, 5)
+        self._ramp_i = 0
+        self.phase = Phase.STOP_RAMP
+        return True
+
+    def _next_setpoint(self, i: int, now_s: float) -> tuple[FloatArray | None, int]:
         if self.phase is Phase.RUNNING:
-            sp = self.q[self.k]
-            self.k += 1
-            if self.k >= self.q.shape[0]:
-                self.phase = Phase.SETTLING
-            return sp, KIND_TRAJECTORY
-        if self.phase is Phase.STOP_RAMP:
+            sp, kind = self._running_setpoint(i, now_s)
+            if self.done:
+                return None, KIND_HOLD
+            if kind == KIND_TRAJECTORY or not self._ramping:
+                return sp, kind
+        if self._ramping:
             assert self._ramp is not None
             if self._ramp_i < self._ramp.shape[0]:
                 sp = self._ramp[self._ramp_i]
@@ -497,7 +554,7 @@ class Execution:
         """The monitor asks for a controlled stop while one (a cancel's or a pause's) is
         already ramping: the same ramp goes on, but the run ends stopped by safety, for the
         monitor's reason, not as the request's cancel or pause."""
-        if self._stop_kind in (Outcome.CANCELLED, Outcome.PAUSED):
+        if self._stop_kind in _REQUESTED_STOPS:
             self._stop_kind = Outcome.STOPPED_BY_SAFETY
             self._trip = (i, dec)
 
@@ -533,14 +590,17 @@ class Execution:
                 dec = self._trip[1]
                 self._finish(self._stop_kind or Outcome.STOPPED_BY_SAFETY, dec.reason)
             elif at_rest:
-                self._finish(Outcome.SUCCEEDED, "trajectory completed; arm at the goal")
+                self._finish(
+                    Outcome.SUCCEEDED, self._end_reason or "trajectory completed; arm at the goal"
+                )
             else:
                 self._finish(Outcome.FAILED, "arm did not settle at the goal within the timeout")
 
     def _finish(self, outcome: Outcome, reason: str) -> None:
         self.phase = Phase.DONE
         self.guard.streaming = False
-        self.driver.set_cycle_hook(None)
+        if self._owns_hook:
+            self.driver.set_cycle_hook(None)
         trip_i, trip_dec = self._trip if self._trip is not None else (None, None)
         self.result = ExecutionResult(
             outcome=outcome,
@@ -556,6 +616,6 @@ class Execution:
             trajectory_setpoints_sent=self._counts["traj"],
             rejected_setpoints=self._counts["rejected"],
             stop_from_index=self._stop_from,
-            cycles_skipped=_syncs_skipped(self.driver) - self._skipped0,
+            cycles_skipped=self.driver.syncs_skipped - self._skipped0,
         )
         self._done.set()
