@@ -276,6 +276,34 @@ def test_a_recorder_without_kinematics_records_the_time_series_only(tmp_path: Pa
     assert s.rows_per_entity.get(CYCLE_ENTITY, 0) == 0  # no arm without its kinematics
 
 
+def test_a_start_given_after_opening_puts_every_row_on_both_timelines(tmp_path: Path) -> None:
+    # the service opens the recording while it prepares the operation, before it is accepted
+    rec = OperationRecorder(tmp_path, "late", kinematics=_kin(), strict=True)
+    rec.log_scene(load_builtin_scene("bladder"))  # static: no clock needed
+    rec.set_started(STARTED_S)
+    assert rec.log_cycles(**_batch(12)) == 12
+    rec.log_operating_state(STARTED_S + 0.5, "BUSY", "executing late")
+    with pytest.raises(ValueError, match=r"started_s is already 1000.0 s"):
+        rec.set_started(STARTED_S + 1.0)
+    report = rec.close()
+    assert report.n_cycles == 12 and rec.error_counts == {"set_started": 1}  # the refusal
+    s = check_recording(rec.path)
+    assert s.ok and {TIMELINE, MONOTONIC_TIMELINE} <= set(s.timelines)
+    assert s.time_range_s[TIMELINE][0] == pytest.approx(0.0)
+    assert s.time_range_s[MONOTONIC_TIMELINE][0] == pytest.approx(STARTED_S)
+    assert read_events(rec.path, "events/operating_state") == [(0.5, "BUSY: executing late")]
+    # one recording, one clock: no start once rows went on op_time alone; not strict: counted
+    legacy = OperationRecorder(tmp_path, "legacy-late")
+    legacy.log_operating_state(0.2, "BUSY", "on op_time")
+    legacy.set_started(STARTED_S)
+    assert legacy.started_s is None and legacy.error_counts == {"set_started": 1}
+    bad = OperationRecorder(tmp_path, "nan-start")
+    bad.set_started(float("nan"))
+    assert bad.started_s is None and "must be finite" in bad.errors[0]
+    for r in (legacy, bad):
+        r.close()
+
+
 def test_the_per_call_interface_records_every_call_spread_over_later_calls(
     tmp_path: Path,
 ) -> None:

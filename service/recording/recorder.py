@@ -343,6 +343,25 @@ class OperationRecorder:
             return t, None
         return t - self.started_s, t
 
+    def set_started(self, started_s: float) -> None:
+        """Give the operation's start (``time.monotonic()`` s) to a recorder opened without
+        one: the service opens the recording while it prepares the operation, before it is
+        accepted. From then on every ``t_s`` is on the ``time.monotonic()`` clock. Refused
+        (an error, as every other; raised when ``strict``) once a start is set or a timed
+        row was logged on the other clock: one recording, one clock."""
+        with self._lock:
+            try:
+                t = float(started_s)
+                if not math.isfinite(t):
+                    raise ValueError(f"started_s = {started_s} s must be finite")
+                if self.started_s is not None:
+                    raise ValueError(f"started_s is already {self.started_s} s")
+                if self.t_range_s is not None or self._buffer or self._pending:
+                    raise ValueError("rows on op_time were logged before the start was set")
+                self.started_s = t
+            except Exception as exc:
+                self._fail("set_started", exc)
+
     def _set_time(self, t_op: float, t_mono: float | None) -> None:
         assert self._stream is not None
         self._stream.set_time(TIMELINE, duration=t_op)
