@@ -189,6 +189,8 @@ class OpData:
     spec: SegmentSpec | None = None
     recorder: OperationRecorder | None = None
     started_s: float = 0.0
+    """The operation's time 0, ``time.monotonic()`` s: its first segment's start (0: not
+    started); the recording's ``op_time`` counts from it."""
     summaries: list[dict[str, Any]] = field(default_factory=list)
     trip: dict[str, Any] | None = None
     findings: tuple[dict[str, Any], ...] = ()
@@ -213,6 +215,10 @@ class OpData:
     servo_spec: ServoSpec | None = None
     servo_tip_mm: FloatArray | None = None
     """The servo's latest target tip, mm (increments add to it, not to the measured tip)."""
+    planned_unlogged: dict[str, tuple[Trajectory, str]] = field(default_factory=dict)
+    """Segments started whose timed trajectory is not yet in the recording, by segment id:
+    (trajectory, entity). Logged once the segment's first telemetry row says when its first
+    setpoint went out."""
 
 
 @dataclass
@@ -700,7 +706,7 @@ class SaroaService:
             data = self._ops.get(effect.op_id)
             if data is not None:
                 if effect.phase == "accepted":
-                    data.started_s = time.monotonic()
+                    _start_clock(data)  # set by its first start, before this
                 self._on_update(data, effect)
         elif isinstance(effect, lc.OperationFinal):
             self._final(effect)
@@ -737,7 +743,6 @@ class SaroaService:
         )
 
     def _on_update(self, data: OpData, u: lc.PublishUpdate) -> None:
-        t_op = time.monotonic() - data.started_s
         if u.phase == "paused":
             tau = data.pause_tau_s or 0.0
             seg = data.trajectory
@@ -755,13 +760,16 @@ class SaroaService:
                 else None,
             )
         if data.recorder is not None:
-            data.recorder.log_operating_state(t_op, u.phase, u.reason)
+            data.recorder.log_operating_state(time.monotonic(), u.phase, u.reason)
         self._put_update(data, u.phase, reason=u.reason)
 
     # ------------------------------------------------------------------ operations end
     def _final(self, f: lc.OperationFinal) -> None:
         with self._lock:
             data = self._ops.pop(f.op_id, None)
+            if data is not None:  # at once: the telemetry thread must not miss a batch
+                data.close_at_s = time.monotonic() + RECORD_AFTER_STOP_S
+                self._closing.append(data)
         if data is None:
             return
         summary: dict[str, Any] = {}
@@ -788,10 +796,10 @@ class SaroaService:
         )
         event_msg = _event_msg(data.trip) if data.trip is not None else None
         if data.recorder is not None:
-            t_op = time.monotonic() - data.started_s
+            now = time.monotonic()
             if data.trip is not None:
-                data.recorder.log_safety_event(t_op, str(data.trip.get("reason", "")), "ERROR")
-            data.recorder.log_operating_state(t_op, f.result, f.reason)
+                data.recorder.log_safety_event(now, str(data.trip.get("reason", "")), "ERROR")
+            data.recorder.log_operating_state(now, f.result, f.reason)
         data.progress = 1.0 if f.result == "succeeded" else data.progress
         self._put_update(
             data,
@@ -814,9 +822,6 @@ class SaroaService:
             },
         )
         LOG.info("operation %s %s: %s", f.op_id, f.result, f.reason)
-        data.close_at_s = time.monotonic() + RECORD_AFTER_STOP_S
-        with self._lock:
-            self._closing.append(data)
 
     def _rejected(self, r: lc.OperationRejected) -> None:
         with self._lock:
@@ -827,8 +832,11 @@ class SaroaService:
         if data.kind is lc.OpKind.REALIGN:
             self._control_q.put("restore_monitor")  # its widened monitor may be in place
         if data.recorder is not None:
-            data.recorder.log_operating_state(0.0, "rejected", r.reason)
-            data.close_at_s = time.monotonic()
+            now = time.monotonic()
+            if data.recorder.started_s is None:  # rejected before it was accepted
+                data.recorder.set_started(now)
+            data.recorder.log_operating_state(now, "rejected", r.reason)
+            data.close_at_s = now
             with self._lock:
                 self._closing.append(data)
 
@@ -905,7 +913,7 @@ class SaroaService:
             return lc.Prepared(job.op_id, False, f"preflight: {pre.reason}")
         data.trajectory = traj
         data.spec = self._segment_spec(job.op_id, 1, traj)
-        data.recorder = self._recorder(job.op_id, ctx, stored, traj)
+        data.recorder = self._recorder(job.op_id, ctx, stored)
         with self._lock:
             self._ops[job.op_id] = data
         return lc.Prepared(
@@ -970,7 +978,7 @@ class SaroaService:
             return lc.Prepared(job.op_id, False, f"insert: preflight: {pre.reason}")
         data = OpData(job.op_id, lc.OpKind.MOVE, ctx, trajectory=traj)
         data.spec = self._segment_spec(job.op_id, 1, traj)
-        data.recorder = self._recorder(job.op_id, ctx, None, traj)
+        data.recorder = self._recorder(job.op_id, ctx, None)
         with self._lock:
             self._ops[job.op_id] = data
         return lc.Prepared(
@@ -1012,7 +1020,7 @@ class SaroaService:
         )
         data.servo_tip_mm = tip
         if self.settings.record:
-            data.recorder = self._recorder(job.op_id, ctx, None, None)
+            data.recorder = self._recorder(job.op_id, ctx, None)
         with self._lock:
             self._ops[job.op_id] = data
         return lc.Prepared(job.op_id, True, "servo started")
@@ -1133,7 +1141,7 @@ class SaroaService:
         data.trajectory = traj
         data.spec = self._segment_spec(job.op_id, 1, traj, realign=True)
         if self.settings.record:
-            data.recorder = self._recorder(job.op_id, ctx, None, traj)
+            data.recorder = self._recorder(job.op_id, ctx, None)
         with self._lock:
             self._ops[job.op_id] = data
         self._journal(
@@ -1203,11 +1211,16 @@ class SaroaService:
         op_id: str,
         ctx: PlanningContext,
         stored: StoredPlan | None,
-        traj: Trajectory | None,
     ) -> OperationRecorder | None:
+        """The operation's recording with its scene and plan, opened while it is prepared;
+        its clock starts when the operation is accepted (:meth:`OperationRecorder.set_started`),
+        each segment's timed trajectory is logged when it starts (:meth:`_log_planned`), and
+        the telemetry thread logs every control cycle (:meth:`_on_telemetry`)."""
         if not self.settings.record:
             return None
-        rec = OperationRecorder(self.settings.recordings_dir, op_id)
+        rec = OperationRecorder(
+            self.settings.recordings_dir, op_id, kinematics=ctx.kin, limits=self._limits()
+        )
         try:
             from planning import cspace
 
@@ -1220,8 +1233,6 @@ class SaroaService:
                     space="joint" if stored.request.planner == "joint" else "position",
                 )
                 rec.log_plan(stored.result)
-            if traj is not None:
-                rec.log_trajectory(traj.t_s, traj.q_rad, traj.qd_rad_s, traj.qdd_rad_s2)
         except Exception as exc:  # recording is best effort; the final names a failure
             self.errors.append(f"recording setup: {exc!r}")
         return rec
@@ -1485,6 +1496,8 @@ class SaroaService:
     def _start(self, data: OpData) -> lc.ControlDone:
         """Start the operation's prepared segment (a resume's remainder: the next one)."""
         assert self.control is not None
+        _start_clock(data)  # the operation's time 0: its first segment's start (not accepted,
+        # which is published once the start is answered: the first cycles would precede it)
         if data.servo_spec is not None:
             res = self.control.start_servo(data.servo_spec)
             why = "servo started" if res.ok else _result_text(res)
@@ -1493,22 +1506,20 @@ class SaroaService:
         spec = nxt[1] if nxt is not None else data.spec
         traj = nxt[0] if nxt is not None else data.trajectory
         assert spec is not None and traj is not None
+        seg_no = int(spec.segment_id.rpartition(".")[2])
+        if data.recorder is not None:  # before the start: its first rows may come at once
+            entity = "trajectory" if seg_no == 1 else f"trajectory/segment_{seg_no}"
+            with self._lock:
+                data.planned_unlogged[spec.segment_id] = (traj, entity)
         res = self.control.start_segment(spec)
         if not res.ok:
+            with self._lock:
+                data.planned_unlogged.pop(spec.segment_id, None)
             return lc.ControlDone("start", False, _result_text(res), op_id=data.op_id)
         if nxt is not None:  # the remainder is the segment now
             data.trajectory, data.spec, data.next_segment = traj, spec, None
-            data.segment = int(spec.segment_id.rpartition(".")[2])
+            data.segment = seg_no
             data.pause_q_rad = data.pause_tau_s = None
-            if data.recorder is not None:
-                t_op = time.monotonic() - data.started_s
-                data.recorder.log_trajectory(
-                    traj.t_s + t_op,
-                    traj.q_rad,
-                    traj.qd_rad_s,
-                    traj.qdd_rad_s2,
-                    entity=f"trajectory/segment_{data.segment}",
-                )
         return lc.ControlDone(
             "start", True, f"{traj.duration_s:.2f} s trajectory", op_id=data.op_id
         )
@@ -1648,21 +1659,51 @@ class SaroaService:
                 if clear is not None:
                     data.min_clearance_mm = min(data.min_clearance_mm, clear)
             if data.recorder is not None:
-                t0 = data.started_s
-                for i in mine:
-                    q = b.measured_rad[i]
-                    if not np.all(np.isfinite(q)):
-                        continue
-                    sp = b.setpoint_rad[i]
-                    data.recorder.log_cycle(
-                        float(b.t_s[i] - t0),
-                        sp if np.all(np.isfinite(sp)) else q,
-                        q,
-                        float(b.pivot_error_mm[i]),
-                        float(b.clearance_mm[i])
-                        if np.isfinite(b.clearance_mm[i])
-                        else float("nan"),
-                    )
+                self._record_cycles(data, b, mine)
+
+    def _record_cycles(self, data: OpData, b: TelemetryBatch, mine: NDArray[np.intp]) -> None:
+        """Rows ``mine`` of the batch into the operation's recording, one row per control
+        cycle (the idle rows only from its start to :data:`RECORD_AFTER_STOP_S` after its
+        final), and the timed trajectory of each segment whose first rows are here."""
+        rec = data.recorder
+        assert rec is not None
+        t = b.t_s[mine]
+        keep = t >= data.started_s
+        if data.close_at_s is not None:
+            keep &= t <= data.close_at_s
+        rows = mine[keep]
+        if rows.size == 0:
+            return
+        self._log_planned(data, b, rows)
+        rec.log_cycles(
+            t_s=b.t_s[rows],
+            setpoint_rad=b.setpoint_rad[rows],
+            measured_rad=b.measured_rad[rows],
+            pivot_error_mm=b.pivot_error_mm[rows],
+            clearance_mm=b.clearance_mm[rows],
+            kind=b.kind[rows],
+        )
+
+    def _log_planned(self, data: OpData, b: TelemetryBatch, rows: NDArray[np.intp]) -> None:
+        """Each started segment's timed trajectory, on the time its first setpoint went out:
+        sample ``k`` goes out at the segment's cycle ``k``, one control period apart."""
+        rec = data.recorder
+        if rec is None or not data.planned_unlogged:
+            return
+        with self._lock:
+            waiting = list(data.planned_unlogged.items())
+        ids = b.segment_id[rows].astype(str)
+        for seg_id, (traj, entity) in waiting:
+            at = np.flatnonzero(ids == seg_id)
+            if at.size == 0:
+                continue
+            i = int(rows[at[0]])
+            start_s = float(b.t_s[i]) - max(int(b.cycle[i]), 0) * self.settings.control_period_s
+            rec.log_trajectory(
+                traj.t_s, traj.q_rad, traj.qd_rad_s, traj.qdd_rad_s2, entity=entity, start_s=start_s
+            )
+            with self._lock:
+                data.planned_unlogged.pop(seg_id, None)
 
     def _clearance(self, data: OpData, q_rows: FloatArray) -> float | None:
         """The smallest exact tip/shaft clearance over these measured configurations, mm."""
@@ -1801,6 +1842,16 @@ def _cause_reason(st: ControlStatus) -> str:
         return ""
     cause = st.monitor_cause or {}
     return str(cause.get("reason", "latched"))
+
+
+def _start_clock(data: OpData) -> None:
+    """The operation's start on ``time.monotonic()``, once; its recording's clock with it
+    (the recorder was opened while the operation was prepared)."""
+    if data.started_s > 0.0:
+        return
+    data.started_s = time.monotonic()
+    if data.recorder is not None:
+        data.recorder.set_started(data.started_s)
 
 
 def _recording_error(rec: OperationRecorder | None) -> str | None:
