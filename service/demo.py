@@ -19,7 +19,7 @@ import numpy as np
 from planning.timing import preload
 from service import api
 from service.client import SaroaClient
-from service.server import SaroaService
+from service.server import RECORD_AFTER_STOP_S, SaroaService
 from service.settings import load_settings
 
 
@@ -57,6 +57,17 @@ class DemoSummary:
         return out
 
 
+def _wait_closed(recording: Path) -> None:
+    """Until the service has closed the operation's recording: it goes on for
+    ``RECORD_AFTER_STOP_S`` after the final (the arm at rest), and stopping the service
+    first would close it at once, without those rows."""
+    from service.recording import footer_state
+
+    t_end = time.monotonic() + RECORD_AFTER_STOP_S + 10.0
+    while footer_state(recording)[0] != "complete" and time.monotonic() < t_end:
+        time.sleep(0.1)
+
+
 def run_demo(out_dir: Path, listen: str = "tcp/127.0.0.1:7447") -> DemoSummary:
     """Run the demo; raises ``RuntimeError`` with a reason if a step fails."""
     t0 = time.monotonic()
@@ -64,6 +75,7 @@ def run_demo(out_dir: Path, listen: str = "tcp/127.0.0.1:7447") -> DemoSummary:
     preload()
     settings = load_settings(
         listen=listen,
+        data_dir=out_dir,  # the control process's lock and socket too: nothing outside out
         recordings_dir=out_dir / "recordings",
         journal_path=out_dir / "journal" / "saroa.jsonl",
     )
@@ -110,6 +122,8 @@ def run_demo(out_dir: Path, listen: str = "tcp/127.0.0.1:7447") -> DemoSummary:
             "recording": m.get("recording"),
             "journal": str(settings.journal_path),
         }
+        if data["recording"]:
+            _wait_closed(Path(data["recording"]))
     finally:
         svc.stop("demo finished")
     from service.planning_job import PlanningContext
