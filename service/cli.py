@@ -120,6 +120,75 @@ def scene_export(
     emit_json(ctx.scene.export())
 
 
+MAX_POINTS_BYTES = 16 * 1024 * 1024
+
+
+@app.command()
+def reach(
+    points: Annotated[str, typer.Option("--points", help="JSON list of [x, y, z] mm; - = stdin")],
+    scene: SceneOpt = "bladder",
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Per tip point: reachable with the pivot constraint, or the reason (docking check)."""
+    from planning import reach as rc
+
+    try:
+        ctx = PlanningContext.open(scene)
+        try:
+            raw = sys.stdin.buffer.read(MAX_POINTS_BYTES + 1) if points == "-" else b""
+            if points != "-":
+                with Path(points).open("rb") as fh:
+                    raw = fh.read(MAX_POINTS_BYTES + 1)
+        except OSError as exc:
+            raise BadInput(f"--points {points}: {exc.strerror or exc}") from None
+        if len(raw) > MAX_POINTS_BYTES:
+            raise BadInput(f"--points: more than {MAX_POINTS_BYTES} bytes")
+        try:
+            tips = rc.parse_tip_list(json.loads(raw))
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError too
+            raise BadInput(f"--points: {str(exc).splitlines()[0]}") from None
+    except BadInput as exc:
+        fail(str(exc))
+    verdicts = rc.classify_tips(ctx.kin, ctx.scene, tips)
+    n_ok = sum(v.reachable for v in verdicts)
+    if as_json:
+        emit_json(
+            {"scene": ctx.scene.name, "reachable": n_ok, "points": [v.as_dict() for v in verdicts]}
+        )
+        return
+    for v in verdicts:
+        x, y, z = v.tip_mm_patient
+        typer.echo(f"({x:.1f}, {y:.1f}, {z:.1f}) mm: {v.reason}")
+    typer.echo(f"{n_ok} of {len(verdicts)} reachable in {ctx.scene.name}")
+
+
+@app.command()
+def dock(
+    scene: SceneOpt = "bladder",
+    keep: Annotated[
+        list[str] | None, typer.Option("--keep", help="X,Y,Z mm that must stay reachable")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="search seed")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Search the cart placement with the best worst-sector coverage (tilt <= 45 deg)."""
+    from planning import reach as rc
+
+    try:
+        ctx = PlanningContext.open(scene)
+        kept = [parse_point_mm(k, "--keep").tolist() for k in keep or []]
+    except BadInput as exc:
+        fail(str(exc))
+    res = rc.dock(ctx.robot, ctx.scene, keep_mm=kept, seed=seed)
+    if as_json:
+        emit_json(res.as_dict())
+        return
+    typer.echo(res.coverage.table())
+    for p, ok in zip(res.keep_mm, res.keep_reachable, strict=True):
+        state = "reachable" if ok else "NOT reachable"
+        typer.echo(f"keeps ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm: {state}")
+
+
 @app.command()
 def plot(
     scene: SceneOpt = "bladder",
