@@ -8,8 +8,8 @@ Three questions a team asks before surgery, each a pure function of its inputs:
 * :func:`sector_coverage` - what fraction of the free space is reachable, per 45 deg
   azimuth sector around the port for tips tilted at most ``psi_max_deg`` (paper Eq. ang),
   and over the whole free space;
-* :func:`dock` - the base placement (cart position, shoulder height, heading) that
-  maximises the worst sector's coverage, keeping named points reachable.
+* :func:`dock` - the base placement (cart position, shoulder height, heading) with the
+  best coverage of the sectors (:func:`placement_score`), keeping named points reachable.
 
 Free tips are sampled uniformly in volume from the scene's own radial map: the free space
 is star-shaped around the port (tip at depth ``d`` along ``e`` is free iff ``d < r(e)``),
@@ -44,6 +44,7 @@ IntArray = NDArray[np.int_]
 SECTOR_DEG = 45.0
 PSI_MAX_DEG = 45.0
 COVERAGE_GOAL = 0.95
+DOCK_HINT = "; another cart placement may reach it (saroa dock)"
 
 
 class TipCode(enum.StrEnum):
@@ -157,10 +158,10 @@ def classify_tips(kin: SaroaKinematics, scene: Scene, tips_mm: FloatArray) -> li
         elif status == IKStatus.WRIST_OUT_OF_REACH:
             code = TipCode.WRIST_OUT_OF_REACH
             wrist = x[i] - kin.forceps_mm * unit[i]
-            reason = _wrist_reason(kin, wrist)
+            reason = _wrist_reason(kin, wrist) + DOCK_HINT
         elif status == IKStatus.JOINT_LIMIT:
             code = TipCode.JOINT_LIMIT
-            reason = "joint limit: " + kin.limit_violation(res.q5d_rad[i])
+            reason = "joint limit: " + kin.limit_violation(res.q5d_rad[i]) + DOCK_HINT
         q = None
         if code == TipCode.REACHABLE:
             q = tuple(float(a) for a in res.q5d_rad[i])
@@ -553,12 +554,12 @@ class DockResult:
         }
 
 
-def soft_min(values: FloatArray, temperature: float = 0.02) -> float:
-    """A smooth stand-in for ``min(values)``, at most ``temperature * log(N)`` above it: the
-    search objective, so that raising any of the worst sectors pays, not only the very worst."""
-    v = np.asarray(values, dtype=np.float64)
-    lo = float(v.min())
-    return lo - temperature * float(np.log(np.mean(np.exp(-(v - lo) / temperature))))
+def placement_score(sector_reach: FloatArray, whole_reach: float) -> float:
+    """What the searches maximise: the mean over sectors of ``min(reach, goal) / goal``
+    (1 exactly when every sector meets :data:`COVERAGE_GOAL`; no sector counts beyond the
+    goal, every sector below it counts), plus a tenth of the whole free space's reach."""
+    c = np.minimum(np.asarray(sector_reach, dtype=np.float64), COVERAGE_GOAL) / COVERAGE_GOAL
+    return float(c.mean()) + 0.1 * float(whole_reach)
 
 
 def setup_from_placement(
@@ -584,13 +585,14 @@ def dock(
     keep_mm: Sequence[Sequence[float]] = (),
     bounds: DockBounds | None = None,
     psi_max_deg: float = PSI_MAX_DEG,
-    n_search: int = 2400,
-    maxiter: int = 60,
+    n_search: int = 1600,
+    maxiter: int = 40,
     seed: int = 0,
 ) -> DockResult:
-    """Search the base placement that maximises the worst sector's coverage (tilt <=
-    ``psi_max_deg``), then the mean sector and the whole free space's reach, with every
-    point of ``keep_mm`` (and the scene's default start and goal) reachable.
+    """Search the base placement with the best :func:`placement_score` (every 45 deg sector
+    of the tilt cone ``psi <= psi_max_deg`` counted up to the goal, then the whole free
+    space's reach), with every point of ``keep_mm`` (and the scene's default start and
+    goal) reachable.
 
     Differential evolution (scipy) over distance, azimuth, height and yaw, seeded: the
     same inputs give the same placement. ``n_search`` free tips per objective
@@ -623,7 +625,7 @@ def dock(
         c = np.bincount(sec, weights=ok[:nc], minlength=n_sec) / per
         w = float(ok[nc : nc + nw].mean())
         missed = int((~ok[nc + nw :]).sum())
-        return -(soft_min(c) + 0.2 * float(c.mean()) + 0.1 * w) + missed
+        return -placement_score(c, w) + missed
 
     box = [b.distance_mm, b.azimuth_deg, b.height_mm, b.yaw_deg]
     best = differential_evolution(
@@ -694,9 +696,9 @@ def design_search(
     seed: int = 0,
 ) -> DesignResult:
     """Search link lengths, forceps length and every scene's base placement together for the
-    best worst sector (tilt <= 45 deg) over all scenes under ``reading``; ties broken by the
-    mean sector and the whole free space's reach. ``keep_mm[scene]`` points (and each
-    scene's default start and goal) must stay reachable. Seeded differential evolution."""
+    best :func:`placement_score` over all scenes' sectors under ``reading``.
+    ``keep_mm[scene]`` points (and each scene's default start and goal) must stay
+    reachable. Seeded differential evolution."""
     gb = geometry or GeometryBox()
     pb = placement or DockBounds()
     rng = np.random.default_rng(seed)
@@ -741,8 +743,7 @@ def design_search(
         nonlocal count
         count += 1
         covs, wholes, missed = evaluate(v)
-        c = np.concatenate(covs)
-        return -(soft_min(c) + 0.2 * float(c.mean()) + 0.1 * float(np.mean(wholes))) + missed
+        return -placement_score(np.concatenate(covs), float(np.mean(wholes))) + missed
 
     box = [gb.l2_mm, gb.l3_mm, gb.forceps_mm]
     box += [pb.distance_mm, pb.azimuth_deg, pb.height_mm, pb.yaw_deg] * len(data)

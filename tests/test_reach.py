@@ -390,3 +390,25 @@ def test_reach_command_bad_scene_and_file_exit_2(tmp_path) -> None:
     assert code == 2 and "unknown scene" in err
     code, _, err = _run("reach", "--points", str(tmp_path / "missing.json"))
     assert code == 2 and "No such file" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("name", ["bladder", "cholecystectomy"])
+def test_saroa_dock_reproduces_the_shipped_set_up(name: str) -> None:
+    # the set-up data in planning/data/scenes.toml is what `saroa dock` finds
+    code, out, _ = _run("dock", "--scene", name, "--json")
+    assert code == 0
+    d = json.loads(out)
+    sc = load_builtin_scene(name)
+    assert d["setup"]["base_mm_patient"] == list(sc.setup.base_mm_patient)
+    assert d["setup"]["base_yaw_deg"] == sc.setup.base_yaw_deg
+    cov = d["coverage"]
+    assert len(cov["sectors"]) == 8 and cov["min_sector"] == min(
+        s["reachable"] for s in cov["sectors"]
+    )
+    assert d["meets_goal"] == (cov["min_sector"] >= 0.95)
+    assert all(k["reachable"] for k in d["keep"])  # the scene's default start and goal
+
+
+def test_saroa_dock_bad_keep_exits_2() -> None:
+    code, out, err = _run("dock", "--scene", "bladder", "--keep", "1,2")
+    assert code == 2 and out == "" and "--keep: expected X,Y,Z" in err
