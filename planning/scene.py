@@ -12,7 +12,8 @@ port and the tip, this one test covers tip and shaft exactly (FIELD-NOTES).
 
 A scene is built from analytic ellipsoids (a sphere is an ellipsoid with equal radii). Each
 primitive says which side is forbidden: the cavity wall forbids its outside, an organ its
-inside. Mesh scenes (``planning.scene_mesh``) provide the same interface by ray casting.
+inside. Mesh scenes (``planning.mesh``) provide the same interface by ray casting;
+``planning.mesh.load_scene`` loads any scene (this module imports no mesh code).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
-from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -110,6 +110,13 @@ class Scene(Protocol):
 
     def min_clearance_mm(self, tip_mm_patient: FloatArray) -> dict[str, tuple[float, int]]:
         """Minimum clearance over the samples and its index, per surface."""
+        ...
+
+    def clearance_below_mm(
+        self, tip_mm_patient: FloatArray, limit_mm: float
+    ) -> tuple[str, float, int] | None:
+        """``None`` if tip and shaft keep at least ``limit_mm`` from every surface at every
+        sample; else the surface with the lowest clearance, its exact minimum and where."""
         ...
 
     def export(self) -> dict[str, object]:
@@ -266,18 +273,16 @@ class Ellipsoid:
         best = np.minimum(dist(tv[:, None])[:, 0], fvals.min(axis=1))
         return np.asarray(best)
 
-    def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
-        """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
+    def segment_distance_bounds_mm(
+        self, a_mm: FloatArray, b_mm: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper bounds (N,), (N,) on :meth:`segment_distance_mm`, cheaply.
 
-        The circumscribed and inscribed spheres, and the ellipsoidal radius, bound the
-        distance from below and above, so only segments whose lower bound beats the best
-        upper bound are solved exactly.
+        The circumscribed and inscribed spheres, and the ellipsoidal radius: with ``u`` the
+        smallest ``|D^-1 (x - c)|`` on the segment, ``r_min (u - 1) <= distance <= r_max
+        (u - 1)`` (triangle inequality in the ``D^-1`` norm) for segments outside (u >= 1).
         """
         a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
-        if self.is_sphere:
-            d = self.segment_distance_mm(a, b)
-            i = int(np.argmin(d))
-            return float(d[i]), i
         outer = Ellipsoid(
             self.name, self.kind, self.center_mm, np.full(3, self.radii_mm.max()), self.forbidden
         )
@@ -286,9 +291,6 @@ class Ellipsoid:
         )
         lower = outer.segment_distance_mm(a, b)
         upper = inner.segment_distance_mm(a, b)
-        # Scaled-space bounds: with u the smallest ellipsoidal radius |D^-1 (x - c)| on the
-        # segment, r_min (u - 1) <= distance <= r_max (u - 1) (triangle inequality in the
-        # D^-1 norm), for segments outside the ellipsoid (u >= 1).
         sa = (a - self.center_mm) / self.radii_mm
         sab = (b - a) / self.radii_mm
         t = np.clip(
@@ -300,10 +302,59 @@ class Ellipsoid:
         outside = u >= 1.0
         lower = np.where(outside, np.maximum(lower, self.radii_mm.min() * (u - 1.0)), lower)
         upper = np.where(outside, np.minimum(upper, self.radii_mm.max() * (u - 1.0)), upper)
+        return np.asarray(lower), np.asarray(upper)
+
+    def min_segment_distance_mm(self, a_mm: FloatArray, b_mm: FloatArray) -> tuple[float, int]:
+        """``min`` over segments of :meth:`segment_distance_mm`, and which segment, exactly.
+
+        Only segments whose lower bound (:meth:`segment_distance_bounds_mm`) beats the best
+        upper bound are solved exactly.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        if self.is_sphere:
+            d = self.segment_distance_mm(a, b)
+            i = int(np.argmin(d))
+            return float(d[i]), i
+        lower, upper = self.segment_distance_bounds_mm(a, b)
         cand = np.flatnonzero(lower <= upper.min())
         d = self.segment_distance_mm(a[cand], b[cand])
         j = int(np.argmin(d))
         return float(d[j]), int(cand[j])
+
+    def segment_distance_below_mm(
+        self, a_mm: FloatArray, b_mm: FloatArray, limit_mm: float
+    ) -> tuple[float, int] | None:
+        """``None`` if every segment keeps ``limit_mm``; else the exact minimum and where.
+
+        Cheapest bound first: the circumscribed sphere's closed-form distance bounds every
+        segment from below; only those below the limit get the ellipsoidal-radius bound
+        (:meth:`segment_distance_bounds_mm`), and only those still below it are solved
+        exactly.
+        """
+        a, b = np.atleast_2d(a_mm), np.atleast_2d(b_mm)
+        if self.is_sphere:
+            d = self.segment_distance_mm(a, b)
+            i = int(np.argmin(d))
+            return (float(d[i]), i) if d[i] < limit_mm else None
+        ab = b - a
+        t = np.clip(
+            np.einsum("ni,ni->n", self.center_mm - a, ab)
+            / np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300),
+            0.0,
+            1.0,
+        )
+        gap = a + t[:, None] * ab - self.center_mm
+        near = np.sqrt(np.einsum("ni,ni->n", gap, gap)) - self.radii_mm.max()
+        cand = np.flatnonzero(near < limit_mm)
+        if cand.size == 0:
+            return None
+        lower, _ = self.segment_distance_bounds_mm(a[cand], b[cand])
+        cand = cand[lower < limit_mm]
+        if cand.size == 0:
+            return None
+        d = self.segment_distance_mm(a[cand], b[cand])
+        j = int(np.argmin(d))
+        return (float(d[j]), int(cand[j])) if d[j] < limit_mm else None
 
 
 def _eberly_root(
@@ -466,18 +517,45 @@ class AnalyticScene(RayCastScene):
         """Primitives whose inside is forbidden."""
         return tuple(p for p in self.primitives if p.forbidden == "inside")
 
+    @cached_property
+    def _ray_tables(self) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Per primitive: ``1 / radii`` (P, 3), the port in scaled coordinates (P, 3) and
+        whether its outside is forbidden (P,): :meth:`Ellipsoid.ray_hit_mm` for all at once."""
+        inv = np.stack([1.0 / p.radii_mm for p in self.primitives])
+        o = np.stack([(self.port_mm - p.center_mm) / p.radii_mm for p in self.primitives])
+        outside = np.array([p.forbidden == "outside" for p in self.primitives])
+        return inv, o, outside
+
     def _hits(self, directions: FloatArray) -> FloatArray:
+        """Distance along unit rays (N, 3) from the port to each primitive, (N, P), mm.
+
+        The same quadratic as :meth:`Ellipsoid.ray_hit_mm`, for all primitives in one pass.
+        """
         d = np.atleast_2d(directions)
-        return np.stack([p.ray_hit_mm(self.port_mm, d) for p in self.primitives], axis=1)
+        inv, o, outside = self._ray_tables
+        ds = d[:, None, :] * inv[None]  # (N, P, 3)
+        a = np.einsum("npi,npi->np", ds, ds)
+        b = 2.0 * np.einsum("npi,pi->np", ds, o)
+        c = np.einsum("pi,pi->p", o, o) - 1.0
+        disc = b * b - 4.0 * a * c
+        hit = disc >= 0.0
+        sq = np.sqrt(np.where(hit, disc, 0.0))
+        t_far = (-b + sq) / (2.0 * a)
+        t_near = (-b - sq) / (2.0 * a)
+        exit_hit = np.where(hit & (t_far > 0.0), t_far, 0.0)
+        entry = np.where(t_near > 0.0, t_near, np.where(t_far > 0.0, 0.0, np.inf))
+        entry = np.where(hit, entry, np.inf)
+        return np.asarray(np.where(outside[None], exit_hit, entry))
 
     def is_free(self, tip_mm_patient: FloatArray, margin_mm: float = 0.0) -> NDArray[np.bool_]:
         """Exact star-shaped test for tip and shaft: depth < r(direction) - margin, (N,)."""
         v = np.atleast_2d(tip_mm_patient) - self.port_mm
-        depth = np.linalg.norm(v, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            e = v / depth[:, None]
-        r = self.radial_distance_mm(np.nan_to_num(e))
-        return np.asarray((v[:, 2] < 0.0) & (depth < r - margin_mm))
+        depth = np.sqrt(np.einsum("ni,ni->n", v, v))
+        below = v[:, 2] < 0.0
+        # rays through the port itself (depth 0) are not below it: any unit vector will do
+        e = v / np.where(below, depth, 1.0)[:, None]
+        r = np.min(self._hits(e), axis=1)
+        return np.asarray(below & (depth < r - margin_mm))
 
     def forbidden_value(self, x_mm: FloatArray) -> FloatArray:
         """Negative inside any forbidden region (min over primitives), (N,)."""
@@ -526,6 +604,37 @@ class AnalyticScene(RayCastScene):
                 out[p.name] = (float(d[i]), i)
         return out
 
+    def clearance_below_mm(
+        self, tip_mm_patient: FloatArray, limit_mm: float
+    ) -> tuple[str, float, int] | None:
+        """``None`` if every sample keeps ``limit_mm``; else the worst surface, its exact
+        minimum clearance and the sample's index (the same check as
+        :meth:`min_clearance_mm` against a limit).
+
+        Only samples whose lower bound on the clearance is below the limit are solved
+        exactly: for an organ the bounds of :meth:`Ellipsoid.min_segment_distance_mm`; for
+        the cavity wall ``r_min (1 - u)`` with ``u = |D^-1 (x - c)|`` the ellipsoidal radius
+        (a point inside with ``u < 1`` is at least that far from the surface).
+        """
+        tips = np.atleast_2d(tip_mm_patient)
+        worst: tuple[str, float, int] | None = None
+        for p in self.primitives:
+            if p.forbidden == "inside":
+                port = np.broadcast_to(self.port_mm, tips.shape)
+                hit = p.segment_distance_below_mm(port, tips, limit_mm)
+            else:
+                u = np.linalg.norm((tips - p.center_mm) / p.radii_mm, axis=1)
+                cand = np.flatnonzero(p.radii_mm.min() * (1.0 - u) < limit_mm)
+                hit = None
+                if cand.size:
+                    d = p.signed_distance_mm(tips[cand])
+                    j = int(np.argmin(d))
+                    if d[j] < limit_mm:
+                        hit = (float(d[j]), int(cand[j]))
+            if hit is not None and (worst is None or hit[0] < worst[1]):
+                worst = (p.name, hit[0], hit[1])
+        return worst
+
     def export(self) -> dict[str, object]:
         """A plain-data description that any tool can check a path against."""
         return {
@@ -566,43 +675,3 @@ def load_builtin_scene(name: str) -> AnalyticScene:
     if name not in data:
         raise SceneError(f"unknown scene {name!r}; known: {', '.join(sorted(data))}")
     return AnalyticScene(SceneSpec.model_validate({"name": name, **data[name]}))
-
-
-MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
-
-
-def load_scene(name_or_path: str) -> Scene:
-    """A built-in scene name, an analytic scene TOML, a mesh manifest TOML or a mesh file.
-
-    A TOML with ``[[surfaces]]`` tables is a mesh manifest (``planning.scene_mesh``); one
-    with ``[[primitives]]`` is analytic. Raises :class:`SceneError` naming the input.
-    """
-    if name_or_path in BUILTIN_SCENES:
-        return load_builtin_scene(name_or_path)
-    path = Path(name_or_path)
-    if not path.exists():
-        raise SceneError(
-            f"unknown scene {name_or_path!r}: not one of {', '.join(BUILTIN_SCENES)} "
-            "and no such file"
-        )
-    suffix = path.suffix.lower()
-    if suffix in MESH_SUFFIXES:
-        from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
-
-        loaded: Scene = scene_mesh.load_mesh_scene(path)
-        return loaded
-    if suffix == ".toml":
-        try:
-            data = tomllib.loads(path.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise SceneError(f"scene file {path}: not valid TOML ({exc})") from exc
-        if "surfaces" in data:
-            from planning import scene_mesh  # type: ignore[attr-defined,unused-ignore]
-
-            mesh_scene: Scene = scene_mesh.load_mesh_scene(path)
-            return mesh_scene
-        try:
-            return AnalyticScene(SceneSpec.model_validate({"name": path.stem, **data}))
-        except ValueError as exc:
-            raise SceneError(f"scene file {path}: {exc}") from exc
-    raise SceneError(f"scene file {path}: expected .toml, .stl, .ply, .obj or .off")

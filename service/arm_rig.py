@@ -7,7 +7,6 @@ tests) and the simulated arm, if any, runs as its own process (``saroa sim-arm``
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -20,10 +19,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers import cia402
-from drivers.base import open_bus
+from drivers.base import ArmDriver, open_bus
 from drivers.canopen_driver import CanopenArmDriver, CanopenConfig
 from drivers.sim_arm import SimArm
 from planning.robot import RobotDescription
+from safety.config import following_error_timeout_ms
 
 FloatArray = NDArray[np.float64]
 
@@ -76,28 +76,33 @@ class BusSniffer:
 
     def counts(self) -> dict[str, int]:
         """Frames seen by kind: sync, rpdo, tpdo, heartbeat, emcy, other."""
-        out = {"sync": 0, "rpdo": 0, "tpdo": 0, "heartbeat": 0, "emcy": 0, "other": 0}
-        for _, cob, _ in list(self.frames):
-            if cob == cia402.SYNC_COB_ID:
-                out["sync"] += 1
-            elif 0x201 <= cob <= 0x27F:
-                out["rpdo"] += 1
-            elif 0x181 <= cob <= 0x1FF:
-                out["tpdo"] += 1
-            elif 0x701 <= cob <= 0x77F:
-                out["heartbeat"] += 1
-            elif 0x081 <= cob <= 0x0FF:
-                out["emcy"] += 1
-            else:
-                out["other"] += 1
-        return out
+        return count_frames(list(self.frames))
+
+
+def count_frames(frames: list[tuple[float, int, bytes]]) -> dict[str, int]:
+    """Frames (time, COB-ID, data) by kind: sync, rpdo, tpdo, heartbeat, emcy, other."""
+    out = {"sync": 0, "rpdo": 0, "tpdo": 0, "heartbeat": 0, "emcy": 0, "other": 0}
+    for _, cob, _ in frames:
+        if cob == cia402.SYNC_COB_ID:
+            out["sync"] += 1
+        elif 0x201 <= cob <= 0x27F:
+            out["rpdo"] += 1
+        elif 0x181 <= cob <= 0x1FF:
+            out["tpdo"] += 1
+        elif 0x701 <= cob <= 0x77F:
+            out["heartbeat"] += 1
+        elif 0x081 <= cob <= 0x0FF:
+            out["emcy"] += 1
+        else:
+            out["other"] += 1
+    return out
 
 
 @dataclass
 class ArmRig:
     """The driver and, on the embedded default, the simulated arm and a sniffer."""
 
-    driver: CanopenArmDriver
+    driver: ArmDriver
     config: CanopenConfig
     interface: str
     channel: str
@@ -141,9 +146,8 @@ def open_rig(
     # CPython hands the GIL over every 5 ms by default; the SYNC cycle, the receive thread and
     # the simulated drives share one interpreter, so ask for 0.5 ms hand-overs.
     sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
-    # 0x6066 in whole SYNC periods: the drives check it per SYNC step, and 20 ms at 50 Hz
-    # would fault on the first step beyond the window (the host's mirror: timing_limits)
-    config.setdefault("following_error_timeout_ms", max(20, math.ceil(3000.0 / rate_hz)))
+    # 0x6066 in whole SYNC periods (the host's mirror: safety.config.production_limits)
+    config.setdefault("following_error_timeout_ms", following_error_timeout_ms(1.0 / rate_hz))
     cfg = CanopenConfig(
         node_ids=node_ids,
         sync_period_s=1.0 / rate_hz,

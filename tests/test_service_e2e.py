@@ -1,5 +1,6 @@
-"""End to end over zenoh on loopback (multicast scouting off): the service with the simulated
-arm on the virtual bus, driven by the Python client exactly as a remote client would."""
+"""End to end over zenoh on loopback (multicast scouting off): the service, its control
+process and the simulated arm in a process of its own (the embedded default), driven by the
+Python client exactly as a remote client would."""
 
 from __future__ import annotations
 
@@ -22,26 +23,12 @@ from hypothesis import strategies as st
 from planning.timing import preload
 from service import api
 from service.client import SaroaClient, ServiceError
+from service.control.interface import MonitorSpec
 from service.journal import read_journal
-from service.safety_shell import SafetyShell
-from service.server import SaroaService
+from service.server import RECORD_AFTER_STOP_S, SaroaService
 from service.settings import load_settings
 
 preload()
-
-# The service runs in this test process with the simulated drives (the embedded default), on
-# a shared 2-core machine: a host stall of 40 ms or more makes it stop the arm, correctly,
-# for timing (a late cycle, stale feedback, the drives' SYNC loss). A test that fails for
-# that reason, and only that, is run again, once; every other failure stands.
-HOST_STALL = [
-    r"control cycle [\d.]+ ms late > ",
-    r"feedback [\d.]+ ms old > ",
-    r"feedback age [\d.]+ s > ",  # the driver's watchdog
-    r"feedback stale \(",
-    r"0x8100",  # the drives' SYNC loss (EMCY)
-    r"0x8130",  # the drives' host-heartbeat loss
-]
-pytestmark = pytest.mark.flaky(reruns=1, only_rerun=HOST_STALL)
 
 HOME = (810.0, 0.0, -360.0)
 NEAR = [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
@@ -56,7 +43,9 @@ def free_port() -> int:
 
 def _start_service(d: Path) -> tuple[SaroaService, str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    s = load_settings(listen=endpoint, recordings_dir=d / "rec", journal_path=d / "j.jsonl")
+    s = load_settings(
+        listen=endpoint, data_dir=d, recordings_dir=d / "rec", journal_path=d / "j.jsonl"
+    )
     svc = SaroaService(s)
     svc.start()
     assert svc.worker is not None
@@ -83,25 +72,19 @@ def own_service(tmp_path: Path) -> Iterator[tuple[SaroaService, SaroaClient]]:
 
 
 def reset_or_recover(c: SaroaClient) -> None:
-    """After a quick stop each joint brakes on its own ramp (0x6085), so the wrist may leave
-    the pivot constraint: reset is then refused, naming the pivot error, and ``recover``
-    realigns the arm and resets. Either way the arm ends ENABLED."""
+    """After a stop: ``reset``; a small pivot error left by a quick stop (each joint brakes
+    on its own ramp, 0x6085) is absorbed by the start of the next move, so only a larger one
+    makes reset refuse, naming ``recover``, which realigns the arm and resets. Either way the
+    arm ends ENABLED (issue 12 section 3: one path from fault to recovery)."""
     r = c.command("reset")
     if not r.ok:
-        assert "pivot error" in r.reason, r.reason
+        assert "send recover" in r.reason, r.reason
         assert c.state().operating_state == "FAULT"
         resp, final = c.recover_and_wait()
         assert resp.accepted, resp.reason
         expect(final, "succeeded")
-    else:
-        # the reset passes under its 2 mm pivot limit, but a plan from the measured state
-        # needs the axis on the pivot (0.05 mm): realign if the stop left it off
-        resp, final = c.recover_and_wait()
-        if resp.accepted:
-            expect(final, "succeeded")
-        else:
-            assert "aligned" in resp.reason, resp.reason
-    assert c.state().operating_state == "ENABLED"
+    snap = c.state()
+    assert snap.operating_state == "ENABLED", f"{snap.operating_state}: {snap.reason}"
 
 
 @pytest.fixture()
@@ -150,9 +133,15 @@ def wait_state(c: SaroaClient, state: str, timeout_s: float = 10.0) -> None:
 
 
 def at_rest(svc: SaroaService) -> bool:
-    assert svc.rig is not None
-    m = svc.rig.driver.read_state()
-    return bool(m.qd_known and np.all(np.abs(m.qd_rad_s) < 1e-3))
+    assert svc.control is not None
+    st = svc.control.status()
+    return bool(st.qd_known and np.all(np.abs(st.measured_qd_rad_s) < 1e-3))
+
+
+def sim(svc: SaroaService):  # type: ignore[no-untyped-def]
+    """The simulated arm's fault-injection handle (its own process)."""
+    assert svc.control is not None and svc.control.sim is not None
+    return svc.control.sim
 
 
 def test_service_comes_up_disabled_and_latched_and_is_alive(
@@ -199,7 +188,8 @@ def test_concurrent_plan_requests_all_answered(service) -> None:  # type: ignore
     for t in threads:
         t.join(60)
     assert len(out) == 4
-    assert all(isinstance(r, api.PlanResponse) and r.status == "success" for r in out), out
+    summary = [r if isinstance(r, Exception) else (r.status, r.reason) for r in out]
+    assert all(isinstance(r, api.PlanResponse) and r.status == "success" for r in out), summary
     assert len({r.plan_id for r in out if isinstance(r, api.PlanResponse)}) == 4
 
 
@@ -286,7 +276,6 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     the arm holds on the path (pivot held), PAUSED; resume streams the rest of the same path
     from rest, and the operation ends succeeded at the plan's goal, in two segments."""
     svc, _ = service
-    assert svc.rig is not None and svc.rig.sim is not None
     assert not client.command("pause").ok and not client.command("resume").ok  # nothing runs
     accepted: list[api.ExecuteResponse] = []
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)), accepted)
@@ -321,7 +310,12 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     # the recording holds the plan's trajectory and the resumed segment's, for replay
     from service.recording import check_recording
 
+    # the recording goes on for RECORD_AFTER_STOP_S after the final (the arm after the stop)
+    t_end = time.monotonic() + RECORD_AFTER_STOP_S + 5.0
     summary = check_recording(final.metrics["recording"])
+    while not summary.ok and time.monotonic() < t_end:
+        time.sleep(0.5)
+        summary = check_recording(final.metrics["recording"])
     assert summary.ok, summary.reason
     assert {"trajectory/q_rad", "trajectory/segment_2/q_rad"} <= set(summary.entity_paths), (
         summary.entity_paths
@@ -329,7 +323,7 @@ def test_pause_holds_on_the_path_and_resume_finishes_the_same_move(client, servi
     # at the plan's goal, by the simulated arm's own account
     assert accepted and accepted[0].plan is not None
     goal_q = accepted[0].plan.path[-1].joints_rad
-    np.testing.assert_allclose(svc.rig.sim.true_q_rad, goal_q, atol=0.01)
+    np.testing.assert_allclose(sim(svc).true_q_rad, goal_q, atol=0.01)
     records = read_journal(svc.settings.journal_path).records
     mine = [r for r in records if r.get("operation_id") == op_id]
     kinds = [r["type"] for r in mine]
@@ -377,12 +371,11 @@ def test_a_preempting_execute_ends_the_paused_operation_then_runs(client) -> Non
 
 def test_a_fault_while_paused_stops_the_operation_by_safety(own_service) -> None:  # type: ignore[no-untyped-def]
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
     _progressed(client, updates, 0.1)
     assert client.command("pause").ok
     wait_state(client, "PAUSED", 10.0)
-    svc.rig.sim.inject_emcy(2, 0x2310)
+    sim(svc).inject_emcy(2, 0x2310)
     assert done.wait(10)
     final = updates[-1]
     expect(final, "stopped_by_safety")
@@ -409,31 +402,31 @@ def test_a_reset_right_after_a_quick_stop_waits_for_rest_and_the_next_move_runs(
     own_service,
 ) -> None:  # type: ignore[no-untyped-def]
     """A reset sent the moment a quick stop mid-motion has ended the operation, then the next
-    move. The quick stop left the wrist off the pivot constraint; under the reset's 2 mm
-    limit the reset passes, and a plan from there would put its first setpoint back on the
-    constraint in one cycle (seen: a 0.35-0.7 mm jump, a SOFT tip-speed trip of 87-178
-    mm/s). So the plan is refused, naming the pivot error and recover; after recover the
-    move runs."""
-    _svc, client = own_service
+    move. The quick stop left the wrist a little off the pivot constraint: the state said
+    "send reset"; the reset waits for rest and passes; the next move starts with a smooth
+    convergence onto the constraint instead of being refused ("send recover first" before)."""
+    svc, client = own_service
     updates, done = _follow(client, api.ExecuteRequest(plan=goal(FAR)))
     _progressed(client, updates, 0.2)
     assert client.command("estop").ok
+    snap = client.state()
+    assert snap.operating_state == "FAULT" and "send reset" in snap.reason, snap.reason
     wait_for(lambda: any(u.phase == "final" for u in updates), 5.0)
-    reset_or_recover(client)  # the moment the operation has ended
-    req = api.ExecuteRequest(plan=goal(NEAR[1]))
-    try:
-        resp, final = client.execute_and_wait(req)
-    except ServiceError as exc:
-        # a reset passes with the pivot error under its hard limit; a plan from a wrist off
-        # the constraint would jump it onto it in one cycle, so it is refused: recover
-        assert exc.error == "faulted" and "off the trocar pivot" in exc.message, exc
-        assert "send recover" in exc.message
-        rresp, rfinal = client.recover_and_wait()
-        assert rresp.accepted, rresp.reason
+    off = _pivot_error_mm(svc)
+    r = client.command("reset")  # the moment the operation has ended
+    if not r.ok:  # only above the 1 mm a move absorbs: the reset names recover
+        assert off > 0.9 and "send recover" in r.reason, (off, r.reason)
+        resp, rfinal = client.recover_and_wait()
+        assert resp.accepted, resp.reason
         expect(rfinal, "succeeded")
-        resp, final = client.execute_and_wait(req)
+    assert client.state().operating_state == "ENABLED"
+    resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[1])))
     assert resp.accepted, resp.reason
     expect(final, "succeeded")
+    assert final is not None and final.metrics is not None
+    assert final.metrics["max_pivot_error_mm"] <= max(off, 0.05) + 0.3, (off, final.metrics)
+    print(f"[absorb] pivot error after the quick stop {off:.3f} mm, move: {resp.reason}")
+    assert _pivot_error_mm(svc) < 0.2
     assert done.wait(10)
 
 
@@ -453,8 +446,7 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
     t = threading.Thread(target=run)
     t.start()
     wait_for(lambda: any(u.progress > 0.05 for u in updates))
-    assert svc.rig is not None and svc.rig.sim is not None
-    svc.rig.sim.inject_emcy(4, 0x2310)
+    sim(svc).inject_emcy(4, 0x2310)
     assert done.wait(30)
     final = updates[-1]
     assert final.result == "stopped_by_safety"
@@ -476,9 +468,8 @@ def test_drive_fault_stops_by_safety_and_latches(own_service) -> None:  # type: 
 
 
 def _pivot_error_mm(svc: SaroaService) -> float:
-    assert svc.rig is not None and svc._shell is not None
-    q = np.asarray(svc.rig.driver.read_state().q_rad, dtype=np.float64)[None, :]
-    return float(svc._shell.kin.pivot_error_mm(q)[0])
+    assert svc.control is not None
+    return float(svc.control.status().pivot_error_mm)
 
 
 def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_service) -> None:  # type: ignore[no-untyped-def]
@@ -486,7 +477,6 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     rests with the forceps axis off the port. Once the joint is free, ``recover`` realigns
     it under the monitor and resets; the arm then plans and moves again."""
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     updates: list[api.OperationUpdate] = []
     done = threading.Event()
 
@@ -497,12 +487,12 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     t = threading.Thread(target=run)
     t.start()
     wait_for(lambda: any(u.progress > 0.1 for u in updates), 20.0)
-    svc.rig.sim.stick_joint(5)
+    sim(svc).stick_joint(5)
     assert done.wait(30)
     assert updates[-1].result == "stopped_by_safety", updates[-1]
     assert client.state().operating_state == "FAULT"
     wait_for(lambda: at_rest(svc))
-    svc.rig.sim.stick_joint(5, stuck=False)
+    sim(svc).stick_joint(5, stuck=False)
     off_mm = _pivot_error_mm(svc)
     assert off_mm > 0.5, off_mm  # the jammed wrist left the axis off the port
     print(f"[recover] pivot error at rest after the jam: {off_mm:.2f} mm")
@@ -516,7 +506,7 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
     assert final.metrics["operating_state"] == "ENABLED", final.metrics
     snap = client.state()
     assert snap.operating_state == "ENABLED" and not snap.fault_latched, snap
-    assert svc._shell is not None and not svc._shell.realignment  # the normal monitor again
+    assert svc.control is not None and not svc.control.status().monitor_realignment
     assert "realigned" in snap.reason
     assert _pivot_error_mm(svc) < 0.2  # on the pivot again (encoder quantisation and lag)
     # the journal has the realignment and its outcome
@@ -538,46 +528,22 @@ def test_a_stuck_wrist_breaks_the_pivot_and_recover_realigns_then_resets(own_ser
 
 
 def test_a_plan_never_starts_under_a_realignment_monitor(own_service) -> None:  # type: ignore[no-untyped-def]
-    """The realignment's monitor widens the pivot limit; a normal move is refused under it."""
+    """The realignment's monitor widens the pivot limit: the control process refuses a normal
+    segment under it (and the service puts the normal monitor back before any plan)."""
     svc, _client = own_service
+    assert svc.control is not None
     stored, resp = svc.plan(goal(NEAR[0]))
     assert stored is not None, resp.reason
-    normal = svc._shell
-    assert normal is not None and not normal.realignment
-    relaxed = SafetyShell(
-        normal.kin, normal.scene, normal.limits, t_s=time.monotonic(), realignment=True
+    res = svc.control.configure_monitor(
+        MonitorSpec("bladder", realignment_pivot_error_start_mm=0.5)
     )
-    svc._shell = relaxed
+    assert res.ok, res.reason
     try:
-        reply = svc._start_operation(stored)
+        spec = svc._segment_spec("test-op", 1, stored.trajectory)
+        refused = svc.control.start_segment(spec)
+        assert not refused.ok and "realign" in refused.reason, refused.reason
     finally:
-        svc._shell = normal
-    assert isinstance(reply, api.ErrorReply) and reply.error == "internal", reply
-    assert "cannot run under this monitor" in reply.message
-
-
-def test_current_state_waits_out_a_late_frame_and_returns_the_last_read_if_none_comes() -> None:
-    from types import SimpleNamespace
-
-    from drivers.base import FeedbackStatus
-    from service.server import current_state
-
-    reads: list[str] = []
-
-    def read_state(after: int) -> SimpleNamespace:
-        reads.append("r")
-        ok = len(reads) > after
-        return SimpleNamespace(ok=ok, status=FeedbackStatus.OK if ok else None, n=len(reads))
-
-    late = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(3)))
-    m = current_state(late, wait_s=1.0)  # type: ignore[arg-type]
-    assert m.ok and m.n == 4
-    reads.clear()
-    never = SimpleNamespace(driver=SimpleNamespace(read_state=lambda: read_state(10**9)))
-    t0 = time.monotonic()
-    m = current_state(never, wait_s=0.1)  # type: ignore[arg-type]
-    assert not m.ok and m.n == len(reads) > 1
-    assert time.monotonic() - t0 >= 0.1
+        assert svc.control.configure_monitor(MonitorSpec("bladder")).ok
 
 
 def test_a_plan_from_the_measured_state_waits_then_reports_it_stale(own_service) -> None:  # type: ignore[no-untyped-def]
@@ -585,23 +551,22 @@ def test_a_plan_from_the_measured_state_waits_then_reports_it_stale(own_service)
     valid state comes: after the MoveIt-style wait the reply is ``state_stale``, naming the
     feedback's age; the service lives on and plans again once the drives speak."""
     svc, client = own_service
-    assert svc.rig is not None and svc.rig.sim is not None
     for node in range(1, 6):
-        svc.rig.sim.silence(node)
+        sim(svc).silence(node)
     try:
-        wait_for(lambda: svc.rig is not None and not svc.rig.driver.read_state().ok)
+        wait_for(lambda: not svc.control.status().feedback_ok)
         t0 = time.monotonic()
         with pytest.raises(ServiceError) as stale:
             client.plan(goal(NEAR[0]))
         waited_s = time.monotonic() - t0
     finally:
         for node in range(1, 6):
-            svc.rig.sim.silence(node, False)
+            sim(svc).silence(node, False)
     assert stale.value.error == "state_stale", stale.value
     assert "no valid measured state within 1.0 s" in stale.value.message
     assert "feedback age" in stale.value.message, stale.value.message
     assert waited_s >= 1.0, waited_s
-    wait_for(lambda: svc.rig is not None and svc.rig.driver.read_state().ok)
+    wait_for(lambda: svc.control.status().feedback_ok)
     reset_or_recover(client)
     assert client.plan(goal(NEAR[0])).status == "success"
 
@@ -704,61 +669,108 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def test_kill_9_mid_execution_then_restart(tmp_path: Path) -> None:
+    """kill -9 of ``saroa serve`` mid-move: the control process brings the arm to a
+    controlled stop along the path and holds it under the monitor (never a limp arm); the
+    planning process goes with the service; the restarted service takes the arm over as it
+    is (FAULT, latched, holding), journals the killed operation as interrupted, and a
+    SIGTERM then stops everything."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp_path / "saroa.toml"
     cfg.write_text(
-        f'listen = "{endpoint}"\nrecordings_dir = "{tmp_path / "rec"}"\n'
+        f'listen = "{endpoint}"\ndata_dir = "{tmp_path}"\nrecordings_dir = "{tmp_path / "rec"}"\n'
         f'journal_path = "{tmp_path / "journal.jsonl"}"\n'
     )
     log = tmp_path / "serve.log"
     proc = _serve(cfg, log)
+    control_pids: list[int] = []
     try:
         with connect_when_up(endpoint) as c:
             assert c.command("enable").ok and c.command("reset").ok
             resp = c.execute(api.ExecuteRequest(plan=goal(FAR)))
-            assert resp.accepted
+            assert resp.accepted, resp.reason
             time.sleep(1.5)
             children = _children(proc.pid)
-            assert children, "the planning process"
-            snap = c.state()  # still moving (a host stall may have stopped it: say why)
+            control_pids = [p for p in children if "service.control" in _cmdline(p)]
+            planning = [p for p in children if "multiprocessing" in _cmdline(p)]
+            assert control_pids and planning, [_cmdline(p) for p in children]
+            snap = c.state()
             assert snap.operating_state == "BUSY", f"{snap.operating_state}: {snap.reason}"
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
             wait_for(lambda: not c.alive(), 10)  # the liveliness token went with it
-            # the planning process does not outlive the service
-            wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in children), 10)
+            # the planning process does not outlive the service; the control process does
+            wait_for(lambda: not any(_alive(p) for p in planning), 15)
+            assert all(_alive(p) for p in control_pids)
     finally:
         if proc.poll() is None:
             proc.kill()
     scan = read_journal(tmp_path / "journal.jsonl")
-    assert scan.seq_contiguous
-    types = [r["type"] for r in scan.records]
-    assert "operation_start" in types and types[0] == "startup"
     started = [r for r in scan.records if r["type"] == "operation_start"]
     finished = {r.get("operation_id") for r in scan.records if r["type"] == "operation_result"}
-    # it died mid-motion: no result record
-    assert started[-1]["operation_id"] not in finished, [
-        r for r in scan.records if r["type"] == "operation_result"
-    ]
+    assert started and started[-1]["operation_id"] not in finished  # it died mid-motion
+    killed = started[-1]["operation_id"]
     proc2 = _serve(cfg, log)
     try:
         with connect_when_up(endpoint) as c:
             snap = c.state()
-            assert snap.operating_state == "DISABLED" and snap.fault_latched
+            # taken over: the control process stopped the move along its path and held
+            assert snap.operating_state == "FAULT" and snap.fault_latched, snap
+            assert "took the arm over" in snap.reason, snap.reason
             assert snap.operation_id is None
-            m0 = snap.measured_joints_rad
+            m0 = np.asarray(snap.measured_joints_rad, float)
             time.sleep(0.5)
-            m1 = c.state().measured_joints_rad
-            assert np.allclose(np.asarray(m0, float), np.asarray(m1, float), atol=1e-6)
+            m1 = np.asarray(c.state().measured_joints_rad, float)
+            np.testing.assert_allclose(m0, m1, atol=1e-4)  # held, not drifting, not limp
             with pytest.raises(ServiceError) as refused:
                 c.execute(api.ExecuteRequest(plan=goal(NEAR[0])))
             assert refused.value.error == "faulted"
+            reset_or_recover(c)  # the operator takes it from there
+            resp, final = c.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[0])))
+            assert resp.accepted, resp.reason
+            expect(final, "succeeded")
         proc2.send_signal(signal.SIGTERM)
         assert proc2.wait(30) == 0
     finally:
         if proc2.poll() is None:
             proc2.kill()
+    wait_for(lambda: not any(_alive(p) for p in control_pids), 15)
     scan2 = read_journal(tmp_path / "journal.jsonl")
     assert scan2.seq_contiguous and len(scan2.records) > len(scan.records)
+    gone = [r for r in scan2.records if r["type"] == "operation_interrupted"]
+    assert [r["operation_id"] for r in gone] == [killed], gone
+    assert gone[0]["last_progress"] is not None and gone[0]["recording"], gone[0]
     assert scan2.records[-1]["type"] == "shutdown"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "journal",
+            "--journal",
+            str(tmp_path / "journal.jsonl"),
+            "--json",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    ops = {o["operation_id"]: o for o in json.loads(out.stdout)["operations"]}
+    assert ops[killed]["result"] == "interrupted", ops[killed]
