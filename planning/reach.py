@@ -105,9 +105,12 @@ def _wrist_reason(kin: SaroaKinematics, wrist_mm: FloatArray) -> str:
     r1 = math.sqrt(kin.l2_mm**2 - rise**2)
     rho = float(math.hypot(w[0], w[1]))
     lo, hi = abs(r1 - kin.r2_mm), r1 + kin.r2_mm
+    # enough decimals that the distance and the bound it breaks never print alike
+    bound = lo if abs(rho - lo) < abs(rho - hi) else hi
+    n = next((k for k in range(1, 7) if f"{rho:.{k}f}" != f"{bound:.{k}f}"), 6)
     return (
-        f"wrist j5 {_fmt(wrist_mm)} is {rho:.0f} mm from the shoulder axis; "
-        f"at that height the arm spans {lo:.0f}..{hi:.0f} mm"
+        f"wrist j5 {_fmt(wrist_mm)} is {rho:.{n}f} mm from the shoulder axis; "
+        f"at that height the arm spans {lo:.{n}f}..{hi:.{n}f} mm"
     )
 
 

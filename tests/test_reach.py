@@ -227,7 +227,9 @@ def test_wrist_back_reading_places_the_tip(robot: RobotDescription) -> None:
 
 def test_elbow_pitch_reading_round_trips_through_the_port(robot: RobotDescription) -> None:
     sc = load_builtin_scene("bladder")
-    setup = ArmSetup(port_mm_patient=(750, 0, -300), base_mm_patient=(150, 0, 100))
+    # a shoulder 1.05 m behind the port where both the wrist reach and the limits hold for
+    # many tips with the shipped geometry (l3 1000 mm: at (150, 0, 100) none are within limits)
+    setup = ArmSetup(port_mm_patient=(750, 0, -300), base_mm_patient=(-300, 0, 100))
     tips = rc.sample_free_tips(sc, 2000, np.random.default_rng(9), min_insertion_mm=10.0)
     sols, masks, reach = rc.pitch_inverse(robot, setup, tips)
     assert reach.any() and masks.any()
