@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 
 from planning.kinematics import SaroaKinematics
 from planning.reach import (
@@ -32,7 +33,9 @@ from planning.scene import BUILTIN_SCENES, load_builtin_scene
 
 # named points the product uses besides the scenes' defaults (service HOME is the bladder's
 # default start; the e2e NEAR points; the HIL move goes HOME -> NEAR[0])
-KEEP = {"bladder": [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]}
+KEEP: dict[str, Sequence[Sequence[float]]] = {
+    "bladder": [(795.0, 20.0, -365.0), (800.0, 30.0, -370.0), (790.0, 10.0, -380.0)]
+}
 ANY_PLACEMENT = DockBounds(distance_mm=(0.0, 2000.0), height_mm=(-300.0, 1500.0))
 
 
@@ -77,6 +80,7 @@ def search(popsize: int, maxiter: int, per_sector: int) -> None:
     """The design search per reading (any placement), then the product's in the cart box."""
     robot = load_robot()
     scenes = [load_builtin_scene(n) for n in BUILTIN_SCENES]
+    runs: list[tuple[Reading, DockBounds, dict[str, Sequence[Sequence[float]]] | None]]
     runs = [(r, ANY_PLACEMENT, None) for r in Reading if r != Reading.ELBOW_YAW_MIRRORED]
     runs.append((Reading.ELBOW_YAW, DockBounds(), KEEP))
     print(
