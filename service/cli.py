@@ -1067,7 +1067,7 @@ def client_home(
     from service import crtk
 
     try:
-        req = crtk.HomeRequest(pose=pose, velocity_scaling=velocity_scaling, preempt=preempt)  # type: ignore[arg-type]
+        req = crtk.HomeRequest(pose=pose, velocity_scaling=velocity_scaling, preempt=preempt)
     except ValueError as exc:
         fail(str(exc).splitlines()[0])
     _run_motion("home", req, wait, connect, key_prefix, zenoh_config, as_json)
