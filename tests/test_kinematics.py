@@ -89,9 +89,7 @@ def test_f_g_gradients_and_hessians_match_finite_differences(
     assert np.allclose(fj.val, q4) and np.allclose(gj.val, q5)
     for j, idx in ((fj, 0), (gj, 1)):
         errs = []
-        # h down to 1e-5: with the 300 mm forceps the wrist can stand 10-30 mm from the port,
-        # where the third derivatives (the differences' h^2 error) are large
-        for h in (3e-5, 1e-5):
+        for h in (9e-5, 3e-5):
             grad, hess = _fd_grad_hess(lambda qq, i=idx: kin.wrist_angles_rad(qq)[i], q, h=h)
             errs.append(
                 (
@@ -121,12 +119,7 @@ def test_tip_jacobian_and_hessian_match_finite_differences(
     tips = kin.tip_mm(q)
     for k, jk in enumerate(jets):
         assert np.allclose(jk.val, tips[:, k])
-        # Richardson-extrapolated central differences (h^4 error): the tip moves
-        # (L - |w - p|) / |w - p| times the wrist's motion, and its third derivatives are
-        # large when the 300 mm forceps is deep and the wrist near the port
-        g1, h1 = _fd_grad_hess(lambda qq, kk=k: kin.tip_mm(qq)[:, kk], q, h=6e-5)
-        g2, h2 = _fd_grad_hess(lambda qq, kk=k: kin.tip_mm(qq)[:, kk], q, h=3e-5)
-        grad, hess = (4.0 * g2 - g1) / 3.0, (4.0 * h2 - h1) / 3.0
+        grad, hess = _fd_grad_hess(lambda qq, kk=k: kin.tip_mm(qq)[:, kk], q, h=1e-4)
         assert np.allclose(jk.grad, grad, rtol=1e-6, atol=1e-4)
         assert np.allclose(jk.hess, hess, rtol=1e-4, atol=5e-2)
 
@@ -140,9 +133,7 @@ def test_metric_is_identity_plus_wrist_outer_products(kin: SaroaKinematics, scen
     lhs = np.einsum("ni,nij,nj->n", dq, g, dq)
     rhs = (dq**2).sum(1) + (f.grad * dq).sum(1) ** 2 + (gg.grad * dq).sum(1) ** 2
     assert np.allclose(lhs, rhs)
-    # G >= I up to eigvalsh's rounding, which scales with |G| (up to ~1e5 near the port)
-    lam = np.linalg.eigvalsh(g)
-    assert np.all(lam >= 1.0 - 1e-13 * np.maximum(lam[:, -1:], 1.0))
+    assert np.all(np.linalg.eigvalsh(g) >= 1.0 - 1e-12)
 
 
 def test_inverse_round_trip_and_pivot_error_zero(kin: SaroaKinematics, scene) -> None:

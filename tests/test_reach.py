@@ -395,14 +395,22 @@ def test_reach_command_bad_scene_and_file_exit_2(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("name", ["bladder", "cholecystectomy"])
-def test_saroa_dock_reproduces_the_shipped_set_up(name: str) -> None:
-    # the set-up data in planning/data/scenes.toml is what `saroa dock` finds
+def test_saroa_dock_does_no_worse_than_the_shipped_set_up(name: str) -> None:
+    # the shipped set-up (planning/data/scenes.toml) predates the advisor: what `saroa dock`
+    # proposes must score at least as well (its own objective, the same sampling)
     code, out, _ = _run("dock", "--scene", name, "--json")
     assert code == 0
     d = json.loads(out)
     sc = load_builtin_scene(name)
-    assert d["setup"]["base_mm_patient"] == list(sc.setup.base_mm_patient)
-    assert d["setup"]["base_yaw_deg"] == sc.setup.base_yaw_deg
+    shipped = rc.sector_coverage(SaroaKinematics(load_robot(), sc.setup), sc)
+    s_shipped = rc.placement_score(
+        np.array([r.reachable for r in shipped.sectors]), shipped.whole_space
+    )
+    s_dock = rc.placement_score(
+        np.array([r["reachable"] for r in d["coverage"]["sectors"]]),
+        d["coverage"]["whole_space"],
+    )
+    assert s_dock >= s_shipped - 0.01, (s_dock, s_shipped, d["setup"])
     cov = d["coverage"]
     assert len(cov["sectors"]) == 8 and cov["min_sector"] == min(
         s["reachable"] for s in cov["sectors"]

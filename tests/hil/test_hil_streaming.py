@@ -33,6 +33,7 @@ import pytest
 
 from drivers import cia402
 from drivers.cia402 import Cia402State
+from service.cli import EXIT_STOPPED_BY_SAFETY
 from tests.hil.uml import REPO_ROOT, BoundRunner, HilResult
 
 pytestmark = pytest.mark.hil
@@ -291,8 +292,12 @@ def test_stream_over_vcan0_follows_the_trajectory(
     assert float(start_error.split(": ")[1].split(" rad")[0]) < 1e-4, start_error
     assert max(run["tracking_error_max_rad"]) < 0.05, run["tracking_error_max_rad"]
     assert run["trajectory_setpoints_after_trip"] == 0
-    assert run["frames"]["sync"] >= 0.9 * run["planned_duration_s"] * RATE_HZ, run["frames"]
-    assert run["frames"]["tpdo"] >= 5 * 0.9 * run["planned_duration_s"] * RATE_HZ, run["frames"]
+    # one control cycle per SYNC, counted by the control process itself (its telemetry):
+    # saroa run's own bus sniffer is an ordinary process beside two SCHED_FIFO ones on this
+    # one-CPU guest, and its socket's queue overflows (it saw 295 of ~640 SYNCs), so its
+    # frame counts are printed, not judged
+    print(f"[stream] run's sniffer frames: {run['frames']}")
+    assert run["telemetry"]["cycles"] >= 0.9 * run["planned_duration_s"] * RATE_HZ, run
     assert np.allclose(run["final_joint_velocities_rad_s"], 0.0, atol=1e-3), run
     np.testing.assert_allclose(run["final_joint_positions_rad"], plan_path[-1], atol=0.01)
     # the arm's own account: at the goal, and no drive raised anything while the host lived
@@ -405,7 +410,7 @@ def test_host_stall_sync_goes_on_drives_quick_stop_on_heartbeat_loss(
     still = [counts for t, counts, _ in tpdo if t > t_hb + 0.3]
     assert still and max(still) - min(still) <= 2, still
     run = s.run
-    assert s.run_rc == 0 and run is not None, s.result.describe()
+    assert s.run_rc == EXIT_STOPPED_BY_SAFETY and run is not None, s.result.describe()
     assert run["status"] == "stopped_by_safety", run
     assert run["sync_source"] == f"kernel BCM SYNC every {1e3 / RATE_HZ:g} ms", run
     # (run["trajectory_setpoints_after_trip"] is not asserted here: the run's own sniffer
