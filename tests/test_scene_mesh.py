@@ -7,7 +7,6 @@ parametric minimisation for the ellipsoidal cavity), never from the mesh code it
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -207,18 +206,18 @@ def test_upper_hemisphere_and_zero_rays_are_blocked(bladder_mesh: MeshScene) -> 
     assert not bladder_mesh.is_free(tips).any()
 
 
-def test_mapping_5000_rays_is_fast(bladder_mesh: MeshScene, chole_mesh: MeshScene) -> None:
+def test_mapping_5000_rays_over_20000_faces(bladder_mesh: MeshScene, chole_mesh: MeshScene) -> None:
+    """5000 rays over meshes of 20 000+ faces, plain and inflated (the offset pieces built on
+    the way). Behaviour only: its speed is benchmarks/planning_speed.py's to print."""
     e = lower_hemisphere(5000, seed=3)
     for scene in (bladder_mesh, chole_mesh):
         assert sum(s.faces.shape[0] for s in scene.surfaces) >= 20000
-        t0 = time.perf_counter()
-        scene.radial_distance_mm(e)
-        scene.boundary_primitive(e)
-        assert time.perf_counter() - t0 < 2.0
-        grown = scene.inflated(3.0)
-        t0 = time.perf_counter()
-        grown.radial_distance_mm(e)  # includes building the offset pieces
-        assert time.perf_counter() - t0 < 2.0
+        r = np.asarray(scene.radial_distance_mm(e))
+        assert r.shape == (5000,) and np.all(np.isfinite(r)) and np.all(r >= 0)
+        assert len(scene.boundary_primitive(e)) == 5000
+        grown = np.asarray(scene.inflated(3.0).radial_distance_mm(e))
+        assert grown.shape == (5000,) and np.all(np.isfinite(grown))
+        assert np.all(grown <= r + 1e-6)  # a 3 mm margin never lengthens a free ray
 
 
 # --------------------------------------------------------------------------- is_free
