@@ -318,7 +318,7 @@ class CartesianMsg(_Strict):
         description="unit forceps axis, wrist -> tip, patient frame"
     )
     pivot_error_mm: Finite = Field(description="distance from the port to the axis, mm")
-    frame: Literal["patient"] = "patient"
+    frame: Literal["patient"] = Field("patient", description="the frame of both vectors")
 
 
 class JointStateMsg(_Strict):

@@ -298,6 +298,14 @@ def run(
     channel: Annotated[str | None, typer.Option(help="CAN channel (socketcan: vcan0)")] = None,
     tip_speed: Annotated[float, typer.Option(help="tip speed limit, mm/s")] = TIP_SPEED_MAX_MM_S,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    realtime: Annotated[
+        bool,
+        typer.Option(
+            "--realtime/--no-realtime",
+            help="the control process at SCHED_FIFO with mlockall where allowed; "
+            "--no-realtime: at this process's priority (a one-CPU test guest)",
+        ),
+    ] = True,
 ) -> None:
     """Plan, time and stream through the control process (by default to the simulated arm,
     in a process of its own).
@@ -338,6 +346,7 @@ def run(
             channel=channel,
             tip_speed_max_mm_s=tip_speed,
             scene_arg=scene,
+            realtime=realtime,
         )
     except BadInput as exc:
         fail(str(exc))

@@ -143,12 +143,6 @@ def test_home_goes_to_the_scenes_start_pose_and_hold_stops_a_move(armed) -> None
     _check_at(c, np.asarray(HOME))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (issue 12 note): through the service a servo_cr stream at 50 Hz "
-    "ends by the 100 ms deadman after one or two increments; the control process's servo "
-    "passes its own tests (tests/test_control_servo.py)",
-)
 def test_servo_cr_follows_the_increments_and_the_deadman_stops_it(armed) -> None:  # type: ignore[no-untyped-def]
     """A 50 Hz stream of 0.2 mm increments (10 mm/s) for one second moves the tip about
     10 mm along +y, on the pivot; when the stream stops, the deadman (100 ms) brings the arm
@@ -223,12 +217,6 @@ def _read_until(fd: int, pattern: bytes, timeout_s: float) -> bytes:
     return out
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (issue 12 note): through the service a servo_cr stream at 50 Hz "
-    "ends by the 100 ms deadman after one or two increments; the control process's servo "
-    "passes its own tests (tests/test_control_servo.py)",
-)
 def test_saroa_client_jog_in_a_pseudo_terminal(armed, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """The keyboard jog: holding the right arrow (auto-repeat every 30 ms for 0.6 s) moves
     the tip +y at the default 2 mm/s; releasing it lets the deadman stop the arm; q quits."""

@@ -138,8 +138,10 @@ if [ "$MODE" != none ]; then
     hil_wait_file "$OUT/watch.ready" 60 || exit 92
 fi
 hil_wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
+# one CPU: the simulated drives (FIFO 30) stand in for hardware with processors of their
+# own; a FIFO control process beside them would starve the watcher and the run's sniffer
 hil_bg run "$PY" -m service.cli run --interface socketcan --channel "$CAN_CHANNEL" --json \\
-    --rate "$RATE_HZ"
+    --rate "$RATE_HZ" --no-realtime
 hil_wait run
 hil_sleep "$AFTER_S"
 hil_kill sim TERM
