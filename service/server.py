@@ -45,7 +45,7 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import zenoh
@@ -138,20 +138,7 @@ QUERYABLES = (
     "state",
 )
 
-ERROR_CODES = frozenset(
-    (
-        "payload_too_large",
-        "malformed_json",
-        "invalid_request",
-        "unknown_scene",
-        "unreachable",
-        "busy",
-        "faulted",
-        "state_stale",
-        "not_found",
-        "internal",
-    )
-)
+ERROR_CODES = frozenset(get_args(api.ErrorKind))  # one list: the API's error kinds
 
 
 class StateStale(RuntimeError):
