@@ -153,7 +153,7 @@ RATIO_TOL = 1e-6
 SOLVER_MARGIN = 0.995
 """TOPPRA runs on the user-scaled rate limits times this (headroom between gridpoints)."""
 MAX_ATTEMPTS = 6
-JERK_SOLVER_MARGIN = 0.98
+JERK_SOLVER_MARGIN = 0.97
 """The jerk-limited profile is built for the jerk limits times this: its LP imposes them at
 three points per stage, the verification at every control period."""
 
