@@ -214,8 +214,15 @@ class SafetyLimits(BaseModel):
         return self
 
 
+#: The driver's feedback watchdog by default, s (``CanopenConfig.feedback_timeout_s``,
+#: ``[bus] feedback_timeout_s``).
+DRIVER_FEEDBACK_TIMEOUT_S = 0.05
+
+
 def production_limits(
-    control_period_s: float = CONTROL_PERIOD_S, tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S
+    control_period_s: float = CONTROL_PERIOD_S,
+    tip_speed_max_mm_s: float = TIP_SPEED_MAX_MM_S,
+    driver_feedback_timeout_s: float = DRIVER_FEEDBACK_TIMEOUT_S,
 ) -> SafetyLimits:
     """The limits the product runs under at a control period: the one home of the timing
     limits (the streaming loop, the service's preflight and the control process all use it).
@@ -228,12 +235,17 @@ def production_limits(
     error must last 3 periods (at least 12 ms, as at 250 Hz) before it trips: at 50 Hz a
     fixed 12 ms is less than one period, and any two consecutive samples beyond the window
     would trip HARD.
+
+    ``driver_feedback_timeout_s``: the driver's watchdog behind the monitor's. A deployment
+    that widens it (a slow test guest: ``[bus] feedback_timeout_s``) widens the monitor's
+    feedback limit with it to 80 % of it, so the monitor still trips first, with its own
+    reason; at the default 50 ms that is the 40 ms floor.
     """
     return SafetyLimits(
         control_period_s=control_period_s,
         tip_speed_max_mm_s=tip_speed_max_mm_s,
         following_error_timeout_s=max(3 * control_period_s, 0.012),
-        feedback_age_max_s=max(6 * control_period_s, 0.040),
+        feedback_age_max_s=max(6 * control_period_s, 0.040, 0.8 * driver_feedback_timeout_s),
         deadline_warning_s=2 * control_period_s,
         deadline_overrun_max_s=max(4 * control_period_s, 0.030),
     )

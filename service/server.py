@@ -349,6 +349,8 @@ class SaroaService:
             max_bus_load=s.bus.max_bus_load,
             robot_file=str(s.robot_file) if s.robot_file else None,
             driver_options={"feedback_timeout_s": s.bus.feedback_timeout_s},
+            # the simulated drives' SYNC-loss reaction: as long as the host's watchdog
+            sim_sync_loss_timeout_s=s.bus.feedback_timeout_s,
             realtime=s.realtime,
         )
 
@@ -1063,7 +1065,8 @@ class SaroaService:
         )
 
     def _limits(self) -> Any:
-        return production_limits(self.settings.control_period_s, self.settings.tip_speed_max_mm_s)
+        s = self.settings
+        return production_limits(s.control_period_s, s.tip_speed_max_mm_s, s.bus.feedback_timeout_s)
 
     def _segment_spec(
         self, op_id: str, segment: int, traj: Trajectory, *, realign: bool = False

@@ -7,7 +7,12 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from safety.config import CONTROL_PERIOD_S, SafetyLimits
+from safety.config import (
+    CONTROL_PERIOD_S,
+    DRIVER_FEEDBACK_TIMEOUT_S,
+    SafetyLimits,
+    production_limits,
+)
 
 
 def test_defaults_are_the_documented_values() -> None:
@@ -23,6 +28,19 @@ def test_defaults_are_the_documented_values() -> None:
     assert lim.deadline_overrun_max_s == pytest.approx(2 * CONTROL_PERIOD_S)
     assert lim.tip_speed_max_mm_s == 20.0  # planning.timing's default
     assert lim.require_operation_enabled is True
+
+
+def test_the_production_feedback_limit_stays_inside_the_drivers_watchdog() -> None:
+    """6 periods, at least 40 ms; a widened driver watchdog (a slow test guest) widens it
+    to 80 % of the watchdog, so the monitor still trips before the driver does."""
+    assert production_limits().feedback_age_max_s == pytest.approx(0.040)
+    assert production_limits(0.02).feedback_age_max_s == pytest.approx(0.12)  # 50 Hz
+    for watchdog_s in (DRIVER_FEEDBACK_TIMEOUT_S, 0.15, 0.5):
+        lim = production_limits(driver_feedback_timeout_s=watchdog_s)
+        assert lim.feedback_age_max_s < watchdog_s
+        assert lim.feedback_age_max_s == pytest.approx(max(0.040, 0.8 * watchdog_s))
+        # nothing else moves with it
+        assert lim.deadline_overrun_max_s == production_limits().deadline_overrun_max_s
 
 
 def test_tip_speed_default_matches_the_timing_layer_if_present() -> None:

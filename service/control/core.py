@@ -42,7 +42,7 @@ from planning.kinematics import SaroaKinematics
 from planning.mesh import load_scene
 from planning.robot import JOINT_NAMES, RobotDescription
 from planning.scene import Scene, SceneError
-from safety.config import SafetyLimits, production_limits
+from safety.config import DRIVER_FEEDBACK_TIMEOUT_S, SafetyLimits, production_limits
 from safety.events import Check, SafetyEvent, Severity
 from safety.monitor import MonitorState
 from safety.realign import realignment_limits
@@ -214,7 +214,9 @@ def _drive_error(exc: Exception, what: str) -> ControlResult:
 
 class ControlCore:
     """See the module docstring. ``driver`` is started (cyclic traffic) by :meth:`start`;
-    ``ring`` (the producer's end) may be None (no telemetry). ``clock``: the driver's."""
+    ``ring`` (the producer's end) may be None (no telemetry). ``clock``: the driver's.
+    ``driver_feedback_timeout_s``: the driver's feedback watchdog, which the monitor's
+    feedback limit stays inside (:func:`safety.config.production_limits`)."""
 
     def __init__(
         self,
@@ -225,8 +227,10 @@ class ControlCore:
         period_s: float,
         ring: TelemetryRing | None = None,
         realtime: RealtimeStatus | None = None,
+        driver_feedback_timeout_s: float = DRIVER_FEEDBACK_TIMEOUT_S,
     ) -> None:
         self.driver = driver
+        self.driver_feedback_timeout_s = driver_feedback_timeout_s
         self.robot = robot
         self.period_s = period_s
         self.ring = ring
@@ -325,7 +329,9 @@ class ControlCore:
         return sc
 
     def _limits(self, spec: MonitorSpec) -> SafetyLimits:
-        limits = production_limits(self.period_s, spec.tip_speed_max_mm_s)
+        limits = production_limits(
+            self.period_s, spec.tip_speed_max_mm_s, self.driver_feedback_timeout_s
+        )
         if spec.realignment_pivot_error_start_mm is not None:
             limits = realignment_limits(limits, spec.realignment_pivot_error_start_mm)
         return limits

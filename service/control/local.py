@@ -182,7 +182,13 @@ class InProcessArmControl(ArmControl):
             "in-process control: the caller's interpreter, no real-time policy", 0.0,
         )  # fmt: skip
         self._core = ControlCore(
-            driver, robot, c.monitor, period_s=self._period_s, ring=self._ring, realtime=rt
+            driver,
+            robot,
+            c.monitor,
+            period_s=self._period_s,
+            ring=self._ring,
+            realtime=rt,
+            driver_feedback_timeout_s=cfg.feedback_timeout_s,
         )
         res = self._core.start()
         if not res.ok:

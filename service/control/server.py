@@ -540,7 +540,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     ring = TelemetryRing.create()
     monitor = itf.MonitorSpec(args.scene, args.tip_speed)
-    core = ControlCore(driver, robot, monitor, period_s=cfg.sync_period_s, ring=ring, realtime=rt)
+    core = ControlCore(
+        driver,
+        robot,
+        monitor,
+        period_s=cfg.sync_period_s,
+        ring=ring,
+        realtime=rt,
+        driver_feedback_timeout_s=cfg.feedback_timeout_s,
+    )
     res = core.start()
     if not res.ok:
         _ready(False, reason=res.reason)
