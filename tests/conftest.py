@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from planning.kinematics import SaroaKinematics
 from planning.robot import RobotDescription, load_robot
 from planning.scene import AnalyticScene, load_builtin_scene
+from tests.rig import RIG_FEEDBACK_TIMEOUT_S
+
+# the test rig's timing profile (tests/rig.py): every service built from settings, here or
+# in a subprocess, runs with the rig's feedback watchdog unless a test sets its own
+os.environ.setdefault("SAROA_BUS__FEEDBACK_TIMEOUT_S", str(RIG_FEEDBACK_TIMEOUT_S))
 
 
 @pytest.fixture(scope="session")

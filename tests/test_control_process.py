@@ -34,6 +34,7 @@ from service.control.interface import (
 )
 from service.control.server import CMD_SOCKET, control_dir
 from service.planning_job import PlanningContext
+from tests.rig import control_timing
 
 CTX = PlanningContext.open("bladder")
 
@@ -71,12 +72,13 @@ def spec(segment_id: str, traj: Trajectory = TRAJ) -> SegmentSpec:
 
 
 def config(run_dir: Path, **kw: object) -> ControlConfig:
+    """The test rig's timing profile (``tests/rig.py``) unless ``kw`` sets its own."""
     return ControlConfig(
         run_dir=str(run_dir),
         monitor=MonitorSpec("bladder"),
         rate_hz=1.0 / PERIOD_S,
         q0_rad=tuple(float(v) for v in TRAJ.q_rad[0]),
-        **kw,  # type: ignore[arg-type]
+        **{**control_timing(), **kw},  # type: ignore[arg-type]
     )
 
 
