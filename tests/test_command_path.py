@@ -43,14 +43,28 @@ from tests.test_service_e2e import (
 
 
 @pytest.fixture(scope="module")
-def armed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[SaroaService, SaroaClient]]:
+def cmd_service(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[tuple[SaroaService, SaroaClient]]:
     svc, endpoint = _start_service(tmp_path_factory.mktemp("cmd"))
     c = SaroaClient(endpoint, timeout_s=60.0)
-    assert c.command("enable").ok
-    reset_or_recover(c)
     yield svc, c
     c.close()
     svc.stop("tests done")
+
+
+@pytest.fixture()
+def armed(cmd_service: tuple[SaroaService, SaroaClient]) -> tuple[SaroaService, SaroaClient]:
+    """The module's service, ENABLED and idle before each test (an estopped or failed test
+    before it does not fail this one)."""
+    _svc, c = cmd_service
+    if c.state().operating_state in ("BUSY", "PAUSED"):
+        c.command("cancel")
+        wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
+    r = c.command("enable")
+    assert r.ok, r.reason
+    reset_or_recover(c)
+    return cmd_service
 
 
 def _q(svc: SaroaService) -> np.ndarray:

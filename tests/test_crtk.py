@@ -34,16 +34,30 @@ PIVOT_TOLERANCE_MM = 0.1
 
 
 @pytest.fixture(scope="module")
-def armed(
+def crtk_service(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> Iterator[tuple[SaroaService, SaroaClient, str]]:
     svc, endpoint = _start_service(tmp_path_factory.mktemp("crtk"))
     c = SaroaClient(endpoint, timeout_s=60.0)
-    assert c.command("enable").ok
-    reset_or_recover(c)
     yield svc, c, endpoint
     c.close()
     svc.stop("tests done")
+
+
+@pytest.fixture()
+def armed(
+    crtk_service: tuple[SaroaService, SaroaClient, str],
+) -> tuple[SaroaService, SaroaClient, str]:
+    """The module's service, ENABLED and idle before each test: a test that failed mid-move
+    or left the arm quick-stopped does not fail the ones after it."""
+    _svc, c, _ = crtk_service
+    if c.state().operating_state in ("BUSY", "PAUSED"):
+        c.command("cancel")
+        wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
+    r = c.command("enable")
+    assert r.ok, r.reason
+    reset_or_recover(c)
+    return crtk_service
 
 
 def _settled_state(c: SaroaClient) -> api.StateSnapshot:
