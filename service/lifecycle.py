@@ -154,6 +154,9 @@ class Life:
     journal_ok: bool = True
     pending: tuple[Waiting, ...] = ()
     """Requests waiting for an arm command's answer (enable, disable, reset)."""
+    final_after_reset: OperationFinal | None = None
+    """A recover's final, sent once the reset that ends it (``end_realign``) answers, so
+    that it reports the state the recover left the arm in."""
 
     @property
     def operating_state(self) -> OperatingState:
@@ -558,8 +561,20 @@ def _arm_done(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, 
         if ev.call in ("reset", "end_realign"):
             estop_latched = False
         answer = (True, ev.reason)
-    new, eff = _set(life, arm=arm, reason=reason, pending=rest, estop_latched=estop_latched)
+    final = life.final_after_reset if ev.call == "end_realign" else None
+    new, eff = _set(
+        life,
+        arm=arm,
+        reason=reason,
+        pending=rest,
+        estop_latched=estop_latched,
+        final_after_reset=None if final is not None else life.final_after_reset,
+    )
     replies = tuple(r for w in waiting for r in _reply(w.rid, answer[0], answer[1]))
+    if final is not None:  # the recover's final, now that its reset answered
+        if arm is not Arm.ENABLED:
+            final = replace(final, reason=f"{final.reason}; then {reason}")
+        return new, (*eff, *replies, final)
     return new, (*eff, *replies)
 
 
@@ -672,7 +687,13 @@ def _started(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, .
         ]
     else:
         effects += [
-            *_reply(op.rid, True, f"accepted: {ev.reason}", op_id=op.op_id, kind="execute"),
+            *_reply(
+                op.rid,
+                True,
+                f"accepted: {'realignment, ' if op.kind is OpKind.REALIGN else ''}{ev.reason}",
+                op_id=op.op_id,
+                kind="execute",
+            ),
             Journal(
                 "operation_start",
                 _fields(operation_id=op.op_id, kind=op.kind.value, duration_s=op.duration_s),
@@ -736,9 +757,18 @@ def _final(
         effects += _reply(op.rid, False, f"operation {op.op_id} ended: {result}")
     nxt: Op | None = None
     if op.kind is OpKind.REALIGN and result == "succeeded" and arm in HOLDING_ARM:
-        # the normal monitor comes back (latched) and is reset if the arm ended aligned
-        new, eff = _set(life, op=None, arm=Arm.RESETTING, reason="realigned; resetting")
-        return new, (*eff, *effects, Control("end_realign", op.op_id))
+        # the normal monitor comes back (latched) and is reset if the arm ended aligned;
+        # the final waits for that reset's answer (_arm_done)
+        final, replies = effects[0], effects[1:]
+        assert isinstance(final, OperationFinal)
+        new, eff = _set(
+            life,
+            op=None,
+            arm=Arm.RESETTING,
+            reason="realigned; resetting",
+            final_after_reset=final,
+        )
+        return new, (*eff, *replies, Control("end_realign", op.op_id))
     if op.kind is OpKind.REALIGN and result != "succeeded":
         arm = Arm.FAULT if arm is not Arm.DISABLED else arm
         why = _fault_reason(f"realignment {result}: {reason}", "recover or reset")
@@ -950,6 +980,11 @@ def _tripped(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, .
         return _final(life, "stopped_by_safety", f"while paused: {ev.reason}", now_s)
     if op is not None and op.phase is OpPhase.RESUMING:
         life = replace(life, op=replace(op, cancel_reason=f"while paused: {ev.reason}"))
+    if life.arm is Arm.FAULT:
+        # already faulted: the first cause stays the reason (first-fault reporting; e.g. a
+        # service that took the arm over says so, and the latch's cause, not the replay of
+        # that cause's event)
+        return life, ()
     new, eff = _set(life, arm=Arm.FAULT, reason=_fault_reason(f"while holding: {ev.reason}"))
     return new, eff
 

@@ -279,8 +279,28 @@ def test_recover_realigns_then_the_normal_monitor_is_reset() -> None:
     assert "cannot be paused" in one_reply(eff).reason
     eff = r.step(SegmentEnded("re1", "succeeded", "aligned"))
     assert calls(eff) == ["end_realign"]
-    r.step(ControlDone("end_realign", True, "realigned (pivot error 0.01 mm); reset"))
+    # failed before: the final went out here, while the reset still ran (state BUSY), so
+    # the recover's final reported BUSY instead of the state it left the arm in
+    assert not [e for e in eff if isinstance(e, OperationFinal)]
+    assert r.state is OperatingState.BUSY
+    eff = r.step(ControlDone("end_realign", True, "realigned (pivot error 0.01 mm); reset"))
     assert r.state is OperatingState.ENABLED
+    finals = [e for e in eff if isinstance(e, OperationFinal)]
+    assert [(f.op_id, f.result, f.reason) for f in finals] == [("re1", "succeeded", "aligned")]
+
+
+def test_a_recover_whose_reset_is_refused_ends_succeeded_and_says_why_it_faulted() -> None:
+    r = enabled()
+    running(r)
+    r.step(SegmentEnded("op1", "stopped_by_safety", "q5 stuck"))
+    r.step(RecoverRequest(r.rid(), "re1"))
+    r.step(Prepared("re1", True, "realignment planned"))
+    r.step(ControlDone("start", True, "ok", op_id="re1"))
+    r.step(SegmentEnded("re1", "succeeded", "aligned"))
+    eff = r.step(ControlDone("end_realign", False, "node 3 not OPERATION ENABLED"))
+    assert r.state is OperatingState.FAULT
+    (final,) = [e for e in eff if isinstance(e, OperationFinal)]
+    assert final.result == "succeeded" and "node 3 not OPERATION ENABLED" in final.reason
 
 
 def test_recover_is_refused_while_busy_and_while_disabled() -> None:
@@ -663,3 +683,19 @@ def test_random_event_sequences_keep_the_guarantees(names: list[str], data: st.D
     missing = w.accepted - set(w.final_count)
     assert not missing, f"accepted without a final: {missing}"
     assert w.run.life.op is None
+
+
+def test_a_trip_while_already_faulted_keeps_the_first_cause() -> None:
+    """First-fault reporting. Failed before: a service that took a latched arm over said
+    so ("took the arm over ...; safety latched: service link lost"), then the control
+    process's retained trip event for that same latch replaced the reason with "while
+    holding: service link lost"."""
+    r = Run()
+    first = "took the arm over from a previous service, holding; safety latched: link lost"
+    r.life = lc.Life(arm=lc.Arm.FAULT, reason=first)
+    eff = r.step(Tripped("service link lost"))
+    assert r.life.reason == first and eff == ()
+    # from ENABLED a trip still faults, naming its cause
+    e = enabled()
+    e.step(Tripped("EMCY 0x8130 on node 2"))
+    assert e.state is OperatingState.FAULT and "EMCY 0x8130" in e.life.reason
