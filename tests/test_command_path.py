@@ -32,6 +32,7 @@ from tests.test_service_e2e import (
     _follow,
     _progressed,
     _start_service,
+    away_from_far,
     expect,
     free_port,
     goal,
@@ -64,6 +65,7 @@ def armed(cmd_service: tuple[SaroaService, SaroaClient]) -> tuple[SaroaService, 
     r = c.command("enable")
     assert r.ok, r.reason
     reset_or_recover(c)
+    away_from_far(c)
     return cmd_service
 
 

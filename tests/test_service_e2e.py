@@ -87,6 +87,16 @@ def reset_or_recover(c: SaroaClient) -> None:
     assert snap.operating_state == "ENABLED", f"{snap.operating_state}: {snap.reason}"
 
 
+def away_from_far(c: SaroaClient) -> None:
+    """The tests' long move goes to FAR: an arm a test left there goes home first (a move
+    from FAR to FAR is over at once, and a test that pauses it would find nothing to
+    pause)."""
+    tip = c.state().tip_mm
+    if tip is not None and float(np.linalg.norm(np.subtract(tip, FAR))) < 30.0:
+        _resp, final = c.execute_and_wait(api.ExecuteRequest(plan=goal(HOME)))
+        expect(final, "succeeded")
+
+
 @pytest.fixture()
 def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
     _svc, endpoint = service
@@ -97,6 +107,7 @@ def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
     r = c.command("enable")
     assert r.ok, r.reason
     reset_or_recover(c)  # an earlier test may have left the arm quick-stopped off the pivot
+    away_from_far(c)
     yield c
     c.close()
 
@@ -412,13 +423,14 @@ def test_a_reset_right_after_a_quick_stop_waits_for_rest_and_the_next_move_runs(
     snap = client.state()
     assert snap.operating_state == "FAULT" and "send reset" in snap.reason, snap.reason
     wait_for(lambda: any(u.phase == "final" for u in updates), 5.0)
-    off = _pivot_error_mm(svc)
     r = client.command("reset")  # the moment the operation has ended
+    off = _pivot_error_mm(svc)  # at rest: the reset waited for it
     if not r.ok:  # only above the 1 mm a move absorbs: the reset names recover
         assert off > 0.9 and "send recover" in r.reason, (off, r.reason)
         resp, rfinal = client.recover_and_wait()
         assert resp.accepted, resp.reason
         expect(rfinal, "succeeded")
+        off = _pivot_error_mm(svc)  # realigned
     assert client.state().operating_state == "ENABLED"
     resp, final = client.execute_and_wait(api.ExecuteRequest(plan=goal(NEAR[1])))
     assert resp.accepted, resp.reason
