@@ -307,6 +307,12 @@ class StateSnapshot(_Strict):
         description="the control process's real-time policy in force (SCHED_FIFO or the "
         "documented fallback, with the reason)",
     )
+    last_final: OperationUpdate | None = Field(
+        None,
+        description="the final update of the most recent operation, as the service published "
+        "it: a follower believes a final on operation/<id> only if it matches this (anyone "
+        "who may publish there could forge one)",
+    )
 
 
 class CartesianMsg(_Strict):

@@ -244,13 +244,24 @@ class SaroaClient:
         out: api.CommandResponse = self._call("hold", api.CommandRequest(), api.CommandResponse)
         return out
 
-    def _still_running(self, operation_id: str) -> bool:
-        """``state`` (answered only by the service's queryable) still shows the operation."""
+    def _service_final(
+        self, operation_id: str, received: api.OperationUpdate
+    ) -> api.OperationUpdate | None:
+        """The operation's final as ``state`` (answered only by the service's queryable)
+        has it, or None while ``state`` still shows the operation running. ``received``
+        (from ``operation/<id>``, which anyone may publish on without access control) only
+        stands when ``state`` cannot tell: a failed query, or a later operation's final."""
         try:
             s = self.state()
         except ServiceError:
-            return False  # cannot tell: do not hold a final back on a failed query
-        return s.operation_id == operation_id and s.operating_state in ("BUSY", "PAUSED")
+            return received  # cannot tell: do not hold a final back on a failed query
+        if s.operation_id == operation_id and s.operating_state in ("BUSY", "PAUSED"):
+            return None
+        if s.last_final is not None and s.last_final.operation_id == operation_id:
+            return s.last_final
+        if s.last_final is None:
+            return None  # the service published no final yet: ``received`` is not its
+        return received  # a later operation's final stands in state: it cannot tell
 
     def _follow(
         self,
@@ -259,8 +270,9 @@ class SaroaClient:
         timeout_s: float,
     ) -> tuple[api.ExecuteResponse, api.OperationUpdate | None]:
         """Follow an operation to its final. A final is believed only once ``state`` no longer
-        shows the operation running: anyone who may publish on ``operation/<id>`` (no
-        access control) could forge one while the arm still moves."""
+        shows the operation running, and then as ``state``'s ``last_final`` has it: anyone
+        who may publish on ``operation/<id>`` (no access control) could forge one while the
+        arm still moves, or just before its real final."""
         updates: queue.Queue[api.OperationUpdate] = queue.Queue(maxsize=1000)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -281,16 +293,21 @@ class SaroaClient:
                 try:
                     u = updates.get(timeout=FINAL_RECHECK_S)
                 except queue.Empty:
-                    if held is not None and not self._still_running(op_id):
-                        return resp, held
+                    if held is not None:
+                        final = self._service_final(op_id, held)
+                        if final is not None:
+                            if on_progress is not None:
+                                on_progress(final)
+                            return resp, final
                     continue
                 if u.operation_id != op_id:
                     continue
                 if u.phase == "final":
-                    if not self._still_running(op_id):
+                    final = self._service_final(op_id, u)
+                    if final is not None:
                         if on_progress is not None:
-                            on_progress(u)
-                        return resp, u
+                            on_progress(final)
+                        return resp, final
                     held = u  # the service still runs it: not (yet) believed
                     continue
                 if on_progress is not None:

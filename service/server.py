@@ -261,6 +261,8 @@ class SaroaService:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._status: ControlStatus | None = None
         self._last_event: api.SafetyEventMsg | None = None
+        self._last_final: api.OperationUpdate | None = None
+        """The latest operation's final as published (``state``'s ``last_final``)."""
         self._monitor_scene = "bladder"
         self._last_js_s = 0.0
         self._responses: dict[str, api.PlanResponse] = {}
@@ -465,6 +467,8 @@ class SaroaService:
             t_s=time.monotonic(),
             **fields,
         )
+        if phase == "final":
+            self._last_final = msg
         try:
             self.session.put(
                 f"{self.prefix}/operation/{data.op_id}", msg.model_dump_json().encode()
@@ -1808,6 +1812,7 @@ class SaroaService:
             scene=scene,
             port_mm=port,
             realtime=st.realtime.to_json(),
+            last_final=self._last_final,
         )
 
 
