@@ -450,7 +450,10 @@ def test_two_arms_behind_one_router(tmp_path: Path) -> None:
                 assert other.command("estop").ok  # anyone may stop any arm
             with pytest.raises(ServiceError, match="unreachable"):
                 clients["arm2", "observer"].command("enable")
-            assert svcs[1].snapshot().operating_state == "FAULT"  # the estop latched it
+            # the estop reached arm2: latched (a disabled arm stays DISABLED; its next
+            # enable comes up FAULT until a reset)
+            assert svcs[1].life.estop_latched
+            assert svcs[1].snapshot().operating_state == "DISABLED"
         finally:
             for c in clients.values():
                 c.close()
