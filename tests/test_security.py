@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -504,10 +505,19 @@ def test_a_16_mib_flood_neither_reaches_nor_grows_the_service(tmp_path: Path) ->
             assert c.command("enable").ok
             base = _rss_mb(proc.pid)
             big = b"{" + b" " * (16 * 1024 * 1024) + b"}"
-            for _ in range(20):
-                with pytest.raises(ServiceError) as err:
+
+            def flood_one() -> str:
+                try:
                     c.call_raw("plan", big, timeout_s=2.0)
-                assert err.value.error == "timeout", err.value  # not payload_too_large
+                except ServiceError as exc:
+                    return exc.error
+                return "answered"
+
+            # twenty at once (the 40 s of one after another bought nothing): each one times
+            # out unanswered, none is payload_too_large
+            with ThreadPoolExecutor(max_workers=20) as pool:
+                errors = list(pool.map(lambda _: flood_one(), range(20)))
+            assert errors == ["timeout"] * 20, errors
             grown = _rss_mb(proc.pid) - base
             assert grown < 40.0, f"service RSS grew {grown:.0f} MB"
             assert c.command("estop").ok

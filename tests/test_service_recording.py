@@ -84,8 +84,10 @@ def test_an_estopped_operation_is_recorded_cycle_by_cycle_and_for_2_s_after_the_
     assert texts[k : k + 3] == ["phase: trajectory", "phase: none (quick stop)", "phase: idle"]
     t_traj, t_stop, t_idle = (phases[k + i][0] for i in range(3))
     t_final = next(t for t, text in states if text.startswith(f"{final.result}:"))
-    # one row per control cycle of the segment: the trajectory's and the quick stop's
-    in_segment = (forceps.t_s >= t_traj) & (forceps.t_s < t_idle)
+    # one row per control cycle of the segment: the trajectory's and the quick stop's (its
+    # last row; the idle rows after it are the control process's, at its own times)
+    in_segment = (forceps.t_s >= t_traj) & (forceps.t_s <= t_stop)
+    assert t_stop < t_idle
     assert int(np.count_nonzero(in_segment)) == final.metrics["cycles"], final.metrics
     # and the arm after the stop, at rest, for RECORD_AFTER_STOP_S after the final
     after = forceps.t_s[forceps.t_s >= t_final]
@@ -100,9 +102,9 @@ def test_an_estopped_operation_is_recorded_cycle_by_cycle_and_for_2_s_after_the_
     pairs = np.asarray(q1.values, dtype=float).reshape(-1, 2)
     assert np.all(np.isnan(pairs[q1.t_s >= t_stop, 0])) and np.all(np.isfinite(pairs[:, 1]))
     # the planned trajectory is on the clock of the setpoints sent: its sample 0 went out
-    # with the segment's first cycle
+    # with the segment's first cycle (idle rows before it may be recorded: not forceps[0])
     planned = read_series(path, ["joints/q1/planned"])["joints/q1/planned"]
-    assert planned.t_s[0] == pytest.approx(forceps.t_s[0], abs=1e-6)
+    assert planned.t_s[0] == pytest.approx(t_traj, abs=1e-6)
     # one clock: op_time + the operation's start = monotonic, the clock of every message
     mono = read_series(path, [CYCLE_ENTITY], timeline=MONOTONIC_TIMELINE)[CYCLE_ENTITY]
     start = mono.t_s - forceps.t_s
