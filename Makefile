@@ -18,11 +18,20 @@ demo: $(STAMP)
 	$(VENV)/bin/saroa demo
 
 ## The whole test suite: ruff, mypy, pytest (HIL included).
+## The HIL tests (user-mode Linux guests: mostly waiting on one guest CPU) run beside the
+## rest, in a pytest of their own whose report follows the main one; either failing fails.
 test: $(STAMP) hil-deps
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy planning drivers safety service benchmarks
-	$(VENV)/bin/pytest
+	@log=$$(mktemp); \
+	$(VENV)/bin/pytest -m hil > $$log 2>&1 & hil=$$!; \
+	$(VENV)/bin/pytest -m "not hil"; rest=$$?; \
+	wait $$hil; hilrc=$$?; \
+	echo "==================== hardware-in-loop tests (pytest -m hil) ===================="; \
+	cat $$log; rm -f $$log; \
+	echo "pytest exit codes: main $$rest, hil $$hilrc"; \
+	test $$rest -eq 0 && test $$hilrc -eq 0
 
 ## Debian packages the HIL tests need: user-mode Linux ships vcan (this kernel has no AF_CAN);
 ## gcc + libc6-dev build the small ptrace shim UML needs on AMX hosts (tests/hil/xstate_shim.c);
