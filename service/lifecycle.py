@@ -42,6 +42,7 @@ Guarantees (tested by stepping, and by a hypothesis property over random event s
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -154,6 +155,8 @@ class Life:
     journal_ok: bool = True
     pending: tuple[Waiting, ...] = ()
     """Requests waiting for an arm command's answer (enable, disable, reset)."""
+    journal_probe_s: float = -math.inf
+    """When a reset last re-tried the journal (``_journal_back``)."""
     final_after_reset: OperationFinal | None = None
     """A recover's final, sent once the reset that ends it (``end_realign``) answers, so
     that it reports the state the recover left the arm in."""
@@ -301,6 +304,9 @@ class Tripped(Event):
 @dataclass(frozen=True)
 class JournalFailed(Event):
     reason: str
+    failed_at_s: float | None = None
+    """When the write failed (the lifecycle's clock); a failure from before the last
+    reset's probe is moot (it was queued behind the reset that freed the journal)."""
 
 
 @dataclass(frozen=True)
@@ -991,6 +997,8 @@ def _tripped(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, .
 
 def _journal_failed(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:
     assert isinstance(ev, JournalFailed)
+    if ev.failed_at_s is not None and ev.failed_at_s < life.journal_probe_s:
+        return life, ()  # a write from before the reset's probe: the probe decides
     reason = f"journal unavailable: {ev.reason}; free its storage, then send reset"
     life = replace(life, journal_ok=False)
     effects: list[Effect] = []
@@ -1014,7 +1022,7 @@ def _journal_failed(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Ef
 def _journal_back(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:
     """A reset with the journal failed: the control's reset is only asked once the edge has
     written a probe record (the edge answers ``JournalFailed`` again if it cannot)."""
-    return _reset(replace(life, journal_ok=True), ev, now_s)
+    return _reset(replace(life, journal_ok=True, journal_probe_s=now_s), ev, now_s)
 
 
 def _control_lost(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, ...]]:

@@ -435,10 +435,11 @@ class SaroaService:
             self.journal.append(record_type, payload)
             return True
         except Exception as exc:  # the record of truth failed: the lifecycle stops new work
+            failed_at_s = time.monotonic()
             self.errors.append(f"journal: {exc!r}")
             LOG.error("journal append failed: %r", exc)
             if not self._stop.is_set():
-                self._post(lc.JournalFailed(f"{type(exc).__name__}: {exc}"))
+                self._post(lc.JournalFailed(f"{type(exc).__name__}: {exc}", failed_at_s))
             return False
 
     def _publish(self, name: str, obj: dict[str, Any] | BaseModel) -> None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import os
+from collections.abc import Iterator
 
 import pytest
 
@@ -39,3 +41,16 @@ def kin(robot: RobotDescription, scene: AnalyticScene) -> SaroaKinematics:
 @pytest.fixture(scope="session")
 def bladder_kin(robot: RobotDescription, bladder: AnalyticScene) -> SaroaKinematics:
     return SaroaKinematics(robot, bladder.setup)
+
+
+@pytest.fixture(autouse=True)
+def _no_log_handler_outlives_its_test() -> Iterator[None]:
+    """A command run in-process (``saroa serve``'s ``logging.basicConfig(force=True)``)
+    points the root logger at the test's captured stderr; once pytest closes that stream,
+    every later log line of a service thread printed "--- Logging error ---" and its stack."""
+    root = logging.getLogger()
+    before = list(root.handlers)
+    yield
+    for handler in root.handlers[:]:
+        if handler not in before:
+            root.removeHandler(handler)

@@ -453,6 +453,25 @@ def test_finding_7_a_journal_failure_faults_and_refuses_new_work() -> None:
     assert calls(eff) == ["reset"]
 
 
+def test_a_journal_failure_from_before_the_resets_probe_does_not_refuse_it() -> None:
+    """Seen on CI under load: a write that failed before the disk was freed posted its
+    failure behind the reset that retried the journal, which then answered "journal
+    unavailable" with room on the disk. A failure older than the probe is moot; a new one
+    still refuses."""
+    r = enabled()
+    r.step(JournalFailed("ENOSPC", failed_at_s=r.t))
+    assert r.state is OperatingState.FAULT
+    stale_s = r.t
+    rid = r.rid()
+    assert calls(r.step(ResetRequest(rid))) == ["reset"]
+    assert r.step(JournalFailed("ENOSPC", failed_at_s=stale_s)) == ()
+    rep = one_reply(r.step(ControlDone("reset", True, "reset: enabled, holding position")))
+    assert rep.ok and r.state is OperatingState.ENABLED
+    # a failure after the probe faults again
+    r.step(JournalFailed("ENOSPC", failed_at_s=r.t + 0.001))
+    assert r.state is OperatingState.FAULT and "journal unavailable" in r.life.reason
+
+
 def test_finding_10_an_enable_that_fails_names_the_drive_and_stays_disabled() -> None:
     r = Run()
     r.step(EnableRequest(r.rid()))
