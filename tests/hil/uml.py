@@ -340,6 +340,21 @@ def _kill_group(proc: subprocess.Popen[bytes], settle_s: float = 5.0) -> None:
         time.sleep(0.01)
 
 
+#: The guest's nice value on the host (root only). The guest stands in for a rig of its own
+#: (the drives have processors of their own); `make test` runs the HIL tests beside the rest
+#: of the suite, whose planners and test processes would otherwise take its one CPU's time
+#: (drives' host-heartbeat consumers, 0x8130, tripped in the guest). Real-time processes of
+#: the host (the control processes, at SCHED_FIFO) still come first.
+GUEST_NICE = -10
+
+
+def _guest_priority() -> list[str]:
+    nice = shutil.which("nice")
+    if nice is None or not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return []
+    return [nice, "-n", str(GUEST_NICE)]
+
+
 def _run_reaped(
     argv: Sequence[str], *, env: Mapping[str, str], cwd: Path, log: Path, deadline_s: float
 ) -> tuple[int | None, bool]:
@@ -790,6 +805,7 @@ class UmlRunner:
             preload = host_env.get("LD_PRELOAD", "")
             host_env["LD_PRELOAD"] = f"{self.config.xstate_shim} {preload}".strip()
         argv = [
+            *_guest_priority(),
             str(self.config.linux_uml),
             f"mem={self.mem_mb}M",
             "rootfstype=hostfs",
