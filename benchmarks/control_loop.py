@@ -119,10 +119,13 @@ def _rt_prefix() -> list[str]:
 @contextlib.contextmanager
 def bare_timer_process(rate_hz: float, duration_s: float) -> Iterator[dict[str, Any]]:
     """The bare timer in its own process at the control process's policy, running while the
-    ``with`` body runs; the figures land in the yielded dict at exit."""
+    ``with`` body runs; the figures land in the yielded dict at exit. It imports at normal
+    priority and takes SCHED_FIFO itself after: started under ``chrt -f``, its 1 s of
+    imports at the loop's priority stalled the measured loop 30-42 ms in every run (this
+    VM's scheduler packs runnable tasks onto one vCPU), so the peer measured itself."""
     out: dict[str, Any] = {}
     p = subprocess.Popen(
-        [*_rt_prefix(), sys.executable, "-m", "benchmarks.control_loop", "--bare", str(rate_hz),
+        [sys.executable, "-m", "benchmarks.control_loop", "--bare", str(rate_hz),
          str(duration_s)],
         stdout=subprocess.PIPE,
         text=True,
@@ -408,6 +411,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--saroa-run", default="500", help="rates of the saroa run rows ('' none)")
     args = ap.parse_args(argv)
     if args.bare is not None:
+        if _rt_prefix():
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
         f = bare_timer(args.bare[0], args.bare[1])
         print(json.dumps(f.__dict__))
         return 0
