@@ -47,6 +47,9 @@ TIMING_STOPS = re.compile(
     r"feedback age [\d.]+ s > 0\.150 s|control cycle [\d.]+ ms late|feedback [\d.]+ ms old"
     r"|feedback stale \(|last 0x8100|no valid measured state within 1\.0 s"
     r"|heartbeat lost \(last \d+ ms ago, limit 200 ms\)"
+    # the drives' host-heartbeat consumer (250 ms) fired while the arm held: the guest did
+    # not run the service's heartbeat (seen with the suite running beside the guest)
+    r"|while holding: node \d EMCY active \(last 0x8130\)"
 )
 
 CONFIG = f"""
