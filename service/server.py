@@ -1466,6 +1466,8 @@ class SaroaService:
                     "send recover",
                 )
             res = c.reset()
+            if res.ok:  # the state answered next says unlatched (the link polls every 20 ms)
+                self._fresh_status(time.monotonic())
             return lc.ControlDone("reset", res.ok, res.reason if res.ok else _result_text(res))
         if job.call in ("end_realign", "restore_monitor"):
             st = self._status_now()
@@ -1483,6 +1485,8 @@ class SaroaService:
                     f"realigned (pivot error {pivot:.3f} mm); enabled, holding position",
                 )
             res = c.reset()
+            if res.ok:  # the recover's final and the state after it say unlatched
+                self._fresh_status(time.monotonic())
             return lc.ControlDone(
                 "end_realign",
                 res.ok,
