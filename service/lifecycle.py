@@ -574,7 +574,7 @@ def _arm_done(life: Life, ev: Event, now_s: float) -> tuple[Life, tuple[Effect, 
         reason=reason,
         pending=rest,
         estop_latched=estop_latched,
-        final_after_reset=None if final is not None else life.final_after_reset,
+        final_after_reset=None if ev.call == "end_realign" else life.final_after_reset,
     )
     replies = tuple(r for w in waiting for r in _reply(w.rid, answer[0], answer[1]))
     if final is not None:  # the recover's final, now that its reset answered

@@ -33,6 +33,7 @@ from tests.test_service_e2e import (
     _progressed,
     _start_service,
     away_from_far,
+    enabled_and_idle,
     expect,
     free_port,
     goal,
@@ -59,12 +60,7 @@ def armed(cmd_service: tuple[SaroaService, SaroaClient]) -> tuple[SaroaService, 
     """The module's service, ENABLED and idle before each test (an estopped or failed test
     before it does not fail this one)."""
     _svc, c = cmd_service
-    if c.state().operating_state in ("BUSY", "PAUSED"):
-        c.command("cancel")
-        wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
-    r = c.command("enable")
-    assert r.ok, r.reason
-    reset_or_recover(c)
+    enabled_and_idle(c)
     away_from_far(c)
     return cmd_service
 

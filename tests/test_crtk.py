@@ -24,8 +24,8 @@ from tests.test_service_e2e import (
     HOME,
     NEAR,
     _start_service,
+    enabled_and_idle,
     expect,
-    reset_or_recover,
     wait_for,
 )
 
@@ -51,12 +51,7 @@ def armed(
     """The module's service, ENABLED and idle before each test: a test that failed mid-move
     or left the arm quick-stopped does not fail the ones after it."""
     _svc, c, _ = crtk_service
-    if c.state().operating_state in ("BUSY", "PAUSED"):
-        c.command("cancel")
-        wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
-    r = c.command("enable")
-    assert r.ok, r.reason
-    reset_or_recover(c)
+    enabled_and_idle(c)
     return crtk_service
 
 

@@ -97,16 +97,22 @@ def away_from_far(c: SaroaClient) -> None:
         expect(final, "succeeded")
 
 
-@pytest.fixture()
-def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
-    _svc, endpoint = service
-    c = SaroaClient(endpoint, timeout_s=60.0)
-    if c.state().operating_state in ("BUSY", "PAUSED"):  # an earlier test failed mid-move
+def enabled_and_idle(c: SaroaClient) -> None:
+    """A module's shared service, ENABLED and idle before the next test: an earlier test
+    may have failed mid-move, or left the arm quick-stopped off the pivot."""
+    if c.state().operating_state in ("BUSY", "PAUSED"):
         c.command("cancel")
         wait_for(lambda: c.state().operating_state not in ("BUSY", "PAUSED"), 20.0)
     r = c.command("enable")
     assert r.ok, r.reason
-    reset_or_recover(c)  # an earlier test may have left the arm quick-stopped off the pivot
+    reset_or_recover(c)
+
+
+@pytest.fixture()
+def client(service: tuple[SaroaService, str]) -> Iterator[SaroaClient]:
+    _svc, endpoint = service
+    c = SaroaClient(endpoint, timeout_s=60.0)
+    enabled_and_idle(c)
     away_from_far(c)
     yield c
     c.close()
