@@ -73,6 +73,24 @@ feedback_timeout_s = 0.15  # 7.5 cycles at 50 Hz: the guest's scheduling, not th
 # the realignment before the second attempt refused for the guest's timing: a timing stop,
 # or the drives' host-heartbeat consumer (EMCY 0x8130: no host heartbeat for 250 ms)
 RECOVERY_BLOCKED = re.compile(TIMING_STOPS.pattern + r"|last 0x8130")
+# the monitor's pivot check judges the joints' latest samples together; when the starved
+# guest delays the simulated drives' answers past a period, the host's cycle can read some
+# joints one SYNC older than the others, and a moving arm then *looks* off the pivot by
+# about |qd| x period x lever (0.01 rad x 0.4 m = 4 mm at 50 Hz). Seen once on CI with 7
+# skipped and 3 late cycles in the same run. Only with that evidence of the guest's timing
+# is a pivot stop the guest's; without it, it fails.
+PIVOT_STOP = re.compile(r"measured pivot error [\d.]+ mm > 2\.000 mm")
+
+
+def guest_timing_stop(reason: str, metrics: dict[str, Any] | None) -> bool:
+    """True for a stop this slow guest causes (see TIMING_STOPS and PIVOT_STOP)."""
+    if TIMING_STOPS.search(reason):
+        return True
+    m = metrics or {}
+    starved = (m.get("cycles_skipped") or 0) > 0 or (m.get("late_cycles") or 0) > 0
+    return bool(PIVOT_STOP.search(reason)) and starved
+
+
 ATTEMPTS = 2  # a run the service stops for the guest's timing is tried once more
 #: The whole guest run, s: under pytest's 300 s, so a starved guest is reported, not killed.
 GUEST_TIMEOUT_S = 240.0
@@ -238,7 +256,7 @@ def test_service_plans_and_executes_over_vcan0_then_stops_on_sigterm(uml: BoundR
         ]
         if not TIMING_STOPS.search(reason) and blocked and RECOVERY_BLOCKED.search(blocked[-1]):
             pytest.xfail(f"the recovery after a timing stop was blocked for timing: {blocked}")
-        assert TIMING_STOPS.search(reason), (ex, final, recovery)
+        assert guest_timing_stop(reason, (final or {}).get("metrics")), (ex, final, recovery)
         pytest.xfail(f"user-mode Linux was too slow for {RATE_HZ} Hz here: {reason}")
     assert final["metrics"]["max_pivot_error_mm"] < 1.0, final["metrics"]
     assert out["state1"]["operating_state"] == "ENABLED", out["state1"]
