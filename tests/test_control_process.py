@@ -99,6 +99,20 @@ def arm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ProcessArmControl]
         c.close()
 
 
+SERVICE_THREADS = ("saroa-ctl-accep", "saroa-ctl-conn", "saroa-ctl-finis")  # comm: 15 bytes
+
+
+def thread_priorities(pid: int) -> list[tuple[str, int]]:
+    """(kernel thread name, rt_priority) of every thread of ``pid`` (``/proc``)."""
+    out = []
+    for task in sorted(Path(f"/proc/{pid}/task").iterdir()):
+        stat = (task / "stat").read_text()
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out.append((name, int(fields[37])))  # field 40 of proc(5): rt_priority
+    return out
+
+
 def test_status_reports_the_realtime_policy_in_force(arm: ProcessArmControl) -> None:
     st = arm.status()
     assert st.alive and st.pid == arm.control_pid and st.pid != os.getpid()
@@ -109,6 +123,14 @@ def test_status_reports_the_realtime_policy_in_force(arm: ProcessArmControl) -> 
             ["chrt", "-p", str(st.pid)], capture_output=True, text=True, check=False
         ).stdout
         assert "SCHED_FIFO" in out, out
+        # the threads that serve the service run one level below the loop; the SYNC,
+        # receive, quick-stop, watchdog and servo threads keep the loop's priority
+        threads = thread_priorities(st.pid)
+        served = {n: p for n, p in threads if n.startswith(SERVICE_THREADS)}
+        assert {n for n in served} == set(SERVICE_THREADS), threads
+        assert set(served.values()) == {st.realtime.priority - 1}, threads
+        loop = [p for n, p in threads if not n.startswith(SERVICE_THREADS)]
+        assert len(loop) >= 6 and set(loop) == {st.realtime.priority}, threads
     assert st.realtime.switch_interval_s == pytest.approx(0.0005)
     assert st.control_period_s == pytest.approx(PERIOD_S)
 

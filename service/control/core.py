@@ -60,6 +60,7 @@ from service.control.interface import (
     SegmentStatus,
     ServoSpec,
 )
+from service.control.realtime import demote_service_thread
 from service.control.ring import TelemetryRing
 from service.control.servo import (
     ConstraintMap,
@@ -500,6 +501,7 @@ class ControlCore:
 
     # ------------------------------------------------------------------ finisher
     def _finish_loop(self) -> None:
+        demote_service_thread(self.realtime)
         while True:
             seg = self._finished.get()
             if seg is None:

@@ -2,10 +2,12 @@
 
 :func:`apply_realtime` is called once, in the control process's main thread, after its
 imports and before any of its threads start (Linux threads inherit the policy of the
-thread that creates them, so the SYNC, receive, command and quick-stop threads all run at
-the same FIFO priority: with the GIL, a thread at normal priority that holds it could
-otherwise be preempted by every CPU-bound process of the machine while the SYNC thread
-waits for it).
+thread that creates them, so every thread of the process runs SCHED_FIFO: with the GIL, a
+thread at normal priority that holds it could otherwise be preempted by every CPU-bound
+process of the machine while the SYNC thread waits for it). The threads that serve the
+service (command connections, their accept loop, the segment finisher) then step one FIFO
+level down (:func:`demote_service_thread`): still above every normal process, but below
+the SYNC, receive, quick-stop, link-watchdog and servo threads when they want the same CPU.
 
 What it does, each step reported in the :class:`RealtimeStatus` it returns:
 
@@ -110,3 +112,46 @@ def current_policy() -> tuple[str, int]:
     pol = os.sched_getscheduler(0)
     names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR") if hasattr(os, n)}
     return names.get(pol, str(pol)), os.sched_getparam(0).sched_priority
+
+
+#: FIFO levels the threads that serve the service run below the loop's priority: command
+#: connections and their accept loop (decoding a trajectory of thousands of samples), the
+#: segment finisher (its report and the young-generation collection). The SYNC, receive,
+#: quick-stop, link-watchdog and servo threads keep the loop's priority. With one CPU for
+#: both, the kernel then runs the SYNC thread first; the GIL is still shared, and the
+#: switch interval (0.5 ms) bounds how long a demoted thread can keep it from the loop.
+SERVICE_THREAD_DEMOTION = 1
+
+
+def name_native_thread(name: str) -> None:
+    """Give the calling thread its kernel name (``comm``, 15 bytes), as ``ps -L``, ``perf``
+    and ``/proc/PID/task/TID/comm`` show it. Linux only; elsewhere, and on failure, nothing."""
+    libc_name = ctypes.util.find_library("c")
+    if not libc_name:
+        return
+    try:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        return
+
+
+def demote_service_thread(loop: RealtimeStatus) -> str:
+    """Run the calling thread ``SERVICE_THREAD_DEMOTION`` FIFO levels below the loop's
+    priority (``loop``: what :func:`apply_realtime` put in force), and name it natively
+    after its Python name. Idempotent (a thread created by a demoted one stays at the same
+    level). Does nothing to the policy when the loop does not run SCHED_FIFO. Returns what
+    it did, for the log; never raises."""
+    import threading
+
+    name_native_thread(threading.current_thread().name)
+    if loop.policy != "SCHED_FIFO" or not hasattr(os, "sched_setscheduler"):
+        return f"{loop.policy}: unchanged"
+    target = max(1, loop.priority - SERVICE_THREAD_DEMOTION)
+    try:
+        if current_policy() != ("SCHED_FIFO", target):
+            # Linux: pid 0 is the calling thread, not the whole process
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(target))
+    except OSError as exc:
+        return f"SCHED_FIFO {target} refused: {exc}"
+    return f"SCHED_FIFO {target}"

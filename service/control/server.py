@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from service.control.realtime import demote_service_thread
+
 LOG = logging.getLogger("saroa.control")
 
 CONTROL_DIR = "control"
@@ -349,6 +351,7 @@ class LinkServer:
 
     # ------------------------------------------------------------------ requests
     def _conn_loop(self, conn: socket.socket) -> None:
+        demote_service_thread(self.core.realtime)  # inherited already; named natively
         p = self.protocol
         try:
             while not self.stop.is_set():
@@ -425,6 +428,8 @@ class LinkServer:
         return res.to_json()  # type: ignore[no-any-return]
 
     def _accept_loop(self) -> None:
+        # below the loop's priority; the connection threads it creates inherit that
+        demote_service_thread(self.core.realtime)
         while not self.stop.is_set():
             try:
                 ready, _, _ = select.select([self.cmd], [], [], 0.2)
