@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 
 from drivers import cia402
+from drivers.canopen_driver import CanopenConfig
 from drivers.cia402 import Cia402State
 from service.cli import EXIT_STOPPED_BY_SAFETY
 from tests.hil.uml import REPO_ROOT, BoundRunner, HilResult
@@ -40,6 +41,10 @@ pytestmark = pytest.mark.hil
 
 RATE_HZ = 50
 NODES = (1, 2, 3, 4, 5)
+HOST_HEARTBEAT_COB_ID = cia402.heartbeat_cob_id(CanopenConfig.host_node_id)
+HOST_HEARTBEAT_CONSUMER_S = CanopenConfig.host_heartbeat_consumer_ms / 1000.0
+#: How much earlier than the sender the guest's bus sniffer may stamp a frame pair, s
+SNIFFER_JITTER_S = 0.05
 SIM_READY = "sim arm: nodes"  # drivers.sim_arm.main logs this once the drives are on the bus
 STALL_S = 1.0
 EMCY_SYNC_LOSS = f"0x{cia402.EMCY_COMMUNICATION:04X}"  # 0x8100
@@ -65,9 +70,9 @@ out, mode, hold_s = os.environ["OUT"], sys.argv[1], float(sys.argv[2])
 SO_TIMESTAMP = 29
 sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
 # kernel filters, to keep this process cheap: 0x080-0x0FF (SYNC, EMCY), 0x200-0x27F (RPDO1),
-# node 4's TPDO1 (0x184)
+# node 4's TPDO1 (0x184), the host's heartbeat (0x77F)
 sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
-                struct.pack("=6I", 0x080, 0x780, 0x200, 0x780, 0x184, 0x7FF))
+                struct.pack("=8I", 0x080, 0x780, 0x200, 0x780, 0x184, 0x7FF, 0x77F, 0x7FF))
 sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMP, 1)  # kernel receive time, CLOCK_REALTIME
 try:
     sock.setsockopt(socket.SOL_SOCKET, 33, 4 << 20)  # SO_RCVBUFFORCE
@@ -338,10 +343,18 @@ def test_kill_9_mid_trajectory_drives_quick_stop_themselves(
     _assert_streamed_before(s, t_kill)
     syncs = s.sync_times()
     assert len(syncs[syncs > t_kill + 0.1]) == 0, syncs[syncs > t_kill] - t_kill  # BCM task gone
+    # the drives' host-heartbeat consumer counts from the last host heartbeat on the bus,
+    # not from the kill: in a starved guest that one may be 150 ms older than the kill (seen
+    # on CI: 0x8130 92.7 ms after the kill, in the same wake-up of the sim as 0x8100)
+    beats = np.array([t for t, cob, _ in s.frames if cob == HOST_HEARTBEAT_COB_ID])
+    assert np.any(beats <= t_kill), "no host heartbeat on the bus before the kill"
     for node in NODES:
         codes = [(t - t_kill, c) for t, n, c in s.emcy() if n == node]
         assert [c for _, c in codes] == [EMCY_SYNC_LOSS, EMCY_HEARTBEAT], codes
-        assert 0.0 < codes[0][0] < 0.5 and 0.1 < codes[1][0] < 1.0, codes
+        assert 0.0 < codes[0][0] < 0.5 and codes[1][0] < 1.0, codes
+        t_lost = codes[1][0] + t_kill
+        since_beat = t_lost - beats[beats <= t_lost].max()
+        assert since_beat > HOST_HEARTBEAT_CONSUMER_S - SNIFFER_JITTER_S, (since_beat, codes)
     sim = s.sim
     assert sim["sync_lost"] and sim["last_sync_age_s"] > 0.9, sim
     for n in sim["nodes"]:
