@@ -41,7 +41,12 @@ from planning.kinematics import SaroaKinematics
 from planning.scene import Scene
 from planning.timing import Trajectory, time_parameterize
 from safety import checks
-from safety.config import CONTROL_RATE_HZ, TIP_SPEED_MAX_MM_S, production_limits
+from safety.config import (
+    CONTROL_RATE_HZ,
+    DRIVER_FEEDBACK_TIMEOUT_S,
+    TIP_SPEED_MAX_MM_S,
+    production_limits,
+)
 from service.arm_rig import ArmRig, BusSniffer, count_frames
 from service.control.interface import (
     ArmControl,
@@ -407,10 +412,14 @@ def run(
     scene_arg: str | None = None,
     run_dir: str | None = None,
     realtime: bool = True,
+    feedback_timeout_s: float = DRIVER_FEEDBACK_TIMEOUT_S,
 ) -> RunReport:
     """The whole ``saroa run`` through the control process; raises :class:`BadInput` for
     requests that cannot start, ``RuntimeError`` when the control process or the drives
     cannot (one line, for ``saroa run``'s exit code 1).
+
+    ``feedback_timeout_s``: the driver's feedback watchdog and the simulated drives' SYNC
+    loss (``[bus] feedback_timeout_s``; the monitor's feedback limit follows at 80 % of it).
 
     ``interface``: ``"virtual"`` or ``"unixcan"`` (the embedded default: the simulated arm
     in its own process), else a python-can interface whose ``channel`` has the arm on it.
@@ -444,6 +453,7 @@ def run(
         scene_arg=scene_arg,
         run_dir=run_dir,
         realtime=realtime,
+        feedback_timeout_s=feedback_timeout_s,
     )
 
 
@@ -460,6 +470,7 @@ def run_prepared(
     scene_arg: str | None = None,
     run_dir: str | None = None,
     realtime: bool = True,
+    feedback_timeout_s: float = DRIVER_FEEDBACK_TIMEOUT_S,
 ) -> RunReport:
     """:func:`run` for a planned and timed trajectory (``plan``: its ``PlanReport``)."""
     rate_hz = 1.0 / traj.control_period_s
@@ -472,6 +483,7 @@ def run_prepared(
         bus_cfg = CanopenConfig(
             sync_period_s=1.0 / rate_hz,
             following_error_timeout_ms=following_error_timeout_ms(1.0 / rate_hz),
+            feedback_timeout_s=feedback_timeout_s,
         )
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
@@ -486,6 +498,8 @@ def run_prepared(
         simulated_arm=embedded,
         q0_rad=tuple(float(v) for v in traj.q_rad[0]),
         realtime=realtime,
+        sim_sync_loss_timeout_s=feedback_timeout_s,
+        driver_options={"feedback_timeout_s": feedback_timeout_s},
     )
     sniffer: BusSniffer | None = None
     arm = ProcessArmControl(cfg)
@@ -539,7 +553,7 @@ def _run_on_control(
     if not en.ok:
         raise RuntimeError(f"enable: {en.reason}")
     st = _wait_status(arm, lambda s: s.feedback_ok and s.qd_known and not s.drive_fault, 2.0)
-    limits = production_limits(period, tip_speed_max_mm_s)
+    limits = production_limits(period, tip_speed_max_mm_s, bus_cfg.feedback_timeout_s)
     pre = checks.preflight(traj, ctx.kin, ctx.scene, limits, st.measured_q_rad, time.monotonic())
     base: dict[str, Any] = {
         "scene": ctx.scene.name,

@@ -123,9 +123,16 @@ def test_enable_and_follow_a_ramp(make_rig: Callable[..., Rig]) -> None:
     # pipeline (2 SYNCs) and lag at <= 0.15 rad/s is ~2 mrad; the margin covers scheduler
     # stalls of a loaded CI machine (wall-clock streaming); the end point is checked tightly
     assert errors.max() < 0.025
+    # at the end point and at rest: the velocity is a finite difference over four samples,
+    # so the first sample at the end point can still show the approach (CI under load:
+    # 0.012 rad/s on q5 at the first sample within 2e-5 rad); it must then settle
     final, _ = wait_until(
         rig.driver.read_state,
-        lambda s: bool(np.abs(s.q_rad - traj(1.0)).max() < 2e-5),
+        lambda s: bool(
+            np.abs(s.q_rad - traj(1.0)).max() < 2e-5
+            and s.qd_known
+            and np.abs(s.qd_rad_s).max() < 0.01
+        ),
     )
     assert final.qd_known and np.abs(final.qd_rad_s).max() < 0.01
     status = rig.driver.drive_status()

@@ -6,7 +6,11 @@ cycles until it, that nothing of the interrupted trajectory reached the bus afte
 
 Each row runs once: the loop no longer shares an interpreter with the simulated drives or
 the test, so a host-timing stop is a failure here, not the load (the rerun rule that this
-file had for such stops is gone).
+file had for such stops is gone). The timing faults (feedback dropped or delayed, heartbeat
+loss, host stall) run at the product's 50 ms feedback watchdog; the others (EMCY, stuck
+joint, pivot drift, the organ-bound setpoint, the clean run) test another check, and run
+the test rig's timing profile (``tests/rig.py``): on CI, with the user-mode Linux guest
+beside the suite, the organ row was once stopped by ``feedback_age`` before its organ.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from drivers.cia402 import PositionScale, rpdo1_cob_id
 from planning.timing import preload
 from service.planning_job import PlanningContext
 from service.run_job import Fault, Injector, prepare, run, run_prepared
+from tests.rig import PRODUCTION_FEEDBACK_TIMEOUT_S, RIG_FEEDBACK_TIMEOUT_S
 
 preload()
 
@@ -54,14 +59,19 @@ ROWS = {
 }
 
 
+#: the rows whose fault is the timing itself: at the product's feedback watchdog
+TIMING_FAULTS = {Fault.DROP_FEEDBACK, Fault.DELAY_FEEDBACK, Fault.HEARTBEAT_LOSS, Fault.HOST_STALL}
+
+
 def run_row(fault: Fault, at_s: float) -> dict:  # type: ignore[type-arg]
-    """Run one row, once."""
-    return run(CTX, START, GOAL, inject=fault, inject_at_s=at_s).data
+    """Run one row, once, under the timing it tests (see the module docstring)."""
+    timeout = PRODUCTION_FEEDBACK_TIMEOUT_S if fault in TIMING_FAULTS else RIG_FEEDBACK_TIMEOUT_S
+    return run(CTX, START, GOAL, inject=fault, inject_at_s=at_s, feedback_timeout_s=timeout).data
 
 
 def run_clean(**kwargs: float) -> dict:  # type: ignore[type-arg]
     """A run with no fault, once."""
-    return run(CTX, START, GOAL, **kwargs).data  # type: ignore[arg-type]
+    return run(CTX, START, GOAL, feedback_timeout_s=RIG_FEEDBACK_TIMEOUT_S, **kwargs).data  # type: ignore[arg-type]
 
 
 def _assert_ended_at_rest(d: dict) -> None:
