@@ -12,8 +12,11 @@ ramps) is the upper bound and linearisation point of a jerk-limited profile that
 the robot's ``qddd_max_rad_s3`` (:mod:`planning.jerk_timing`, README "Timing"); its samples
 are verified for the jerk too (at the samples, acceleration steps over ``T``, position third
 differences over ``T^3``) and a breach tightens that joint's jerk limit and retimes. The
-path is the same: only its timing changes. ``jerk_limited=False`` is TOPPRA alone, as
-described below, a peer for comparison.
+path is the same: only its timing changes. A path that turns so sharply that TOPPRA's
+speed falls to nothing at one gridpoint (a near-cusp) must stop there: it is timed as
+rest-to-rest pieces joined at such stops (``_interior_stops``), since a C1 profile passing a
+stop takes a time that grows like ``log(1 / speed)``. ``jerk_limited=False`` is TOPPRA alone,
+as described below, a peer for comparison.
 
 What is done, and why (FIELD-NOTES "TOPPRA 0.6.10"):
 
@@ -85,6 +88,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -156,6 +160,14 @@ MAX_ATTEMPTS = 6
 JERK_SOLVER_MARGIN = 0.97
 """The jerk-limited profile is built for the jerk limits times this: its LP imposes them at
 three points per stage, the verification at every control period."""
+CRAWL_RATIO = 1.25
+"""A jerk-limited timing longer than this times TOPPRA's own is taken for a crawl past a
+near-stop, and a rest-to-rest stop is tried there (``_jerk_timed``)."""
+STOP_ROUNDS = 3
+"""Stops added that way, at most."""
+STOP_DIP = 0.05
+"""An interior gridpoint where TOPPRA's ``sqrt(x)`` is below this fraction of both
+neighbours' is a stop the jerk-limited timing makes rest to rest (``_interior_stops``)."""
 
 _FD_STEP = 1e-6  # central-difference step for the tip derivative (rad of q, or s of time)
 _UNBOUNDED_X = 1e12  # "no bound" on sigma-dot^2 (the path parameter is normalised to [0, 1])
@@ -390,6 +402,47 @@ def _directional(fn: TipFunction, q: FloatArray, v: FloatArray) -> FloatArray:
     both = np.asarray(fn(np.vstack([q + h * v, q - h * v])), dtype=np.float64)
     n = q.shape[0]
     return (both[:n] - both[n:]) / (2.0 * h)
+
+
+class _SubPath(_Path):
+    """The piece ``[a, b]`` of a path, reparametrised on [0, 1]: ``q_sub(u) = q(a + u (b -
+    a))`` (its ``k``-th derivative scaled by ``(b - a)^k``); its knots are the parent's inside
+    the piece. One rest-to-rest piece of a path that must stop inside (``_interior_stops``)."""
+
+    def __init__(self, parent: _Path, a: float, b: float) -> None:
+        inner = parent.sigma[(parent.sigma > a) & (parent.sigma < b)]
+        knots = np.concatenate([[0.0], (inner - a) / (b - a), [1.0]])
+        first = parent.q_first if a == 0.0 else parent(np.array([a]))[0]
+        last = parent.q_last if b == 1.0 else parent(np.array([b]))[0]
+        super().__init__(
+            parent.spline, parent.d1, parent.d2, parent.d3, knots, first.copy(), last.copy()
+        )
+        self.parent, self.a, self.length = parent, a, b - a
+
+    def __call__(self, ss: ArrayLike, order: int = 0) -> FloatArray:
+        u = np.asarray(ss, dtype=np.float64)
+        return self.parent(self.a + u * self.length, order) * self.length**order
+
+
+class _SubTip(_Tip):
+    """The tip model on a :class:`_SubPath` (tip samples' spline scaled like the path)."""
+
+    def __init__(self, parent: _Tip, piece: _SubPath) -> None:
+        self.fn, self.d1 = parent.fn, parent.d1
+        self.a, self.length = piece.a, piece.length
+
+    def dx_dsigma(self, path: _Path, sigma: FloatArray) -> FloatArray:
+        if self.d1 is not None:
+            return np.asarray(self.d1(self.a + sigma * self.length), dtype=np.float64) * self.length
+        return super().dx_dsigma(path, sigma)
+
+    def speed(
+        self, path: _Path, sigma: FloatArray, q: FloatArray, qd: FloatArray, sd: FloatArray
+    ) -> FloatArray:
+        if self.d1 is not None:
+            dx = np.linalg.norm(np.asarray(self.d1(self.a + sigma * self.length)), axis=1)
+            return np.asarray(dx * self.length * sd, dtype=np.float64)
+        return super().speed(path, sigma, q, qd, sd)
 
 
 # --------------------------------------------------------------------------- profile
@@ -714,6 +767,158 @@ def _jerk_law(
     if jp is None:
         return None, why
     return jerk_timing.sample(jp, period), ""
+
+
+def _interior_stops(profile: _Profile, path: _Path, acc: FloatArray) -> list[float]:
+    """Where the path must come to rest inside: ``sigma`` of each near-cusp.
+
+    TOPPRA's ``sqrt(x)`` falls linearly to almost nothing at one gridpoint there (the path
+    turns so sharply that the acceleration limits leave no speed: seen on a random smooth
+    path, ``sqrt(x)`` 0.056 and 0.097 either side of 7e-5, and 0.040 / 0.070 / 2e-4 with
+    twice the gridpoints). The jerk-limited law cannot pass such a point well: its ``y`` is
+    C1 and piecewise quadratic, so near a stop ``y ~ k (r - r0)^2`` and the time ``int dr /
+    sqrt(y)`` grows like ``log(1 / y_min)`` (270 s for a path TOPPRA times in 6.1 s). A stop
+    is rest to rest instead, with the end reparametrisation's exact zero speed and
+    acceleration. A gridpoint counts when ``sqrt(x)`` there is below ``STOP_DIP`` of both
+    neighbours'; the stop is the spline knot nearby (or the gridpoint) where the curvature
+    term ``max_j |q_j''| / a_j`` is largest (``q''`` of a cubic spline is piecewise linear, so
+    its extremes are at knots). Stops closer than two stages to an end or to each other
+    merge."""
+    g, sq = profile.grid, np.sqrt(profile.x)
+    if g.size < 5:
+        return []
+    mid = sq[1:-1]
+    dip = (mid < STOP_DIP * sq[:-2]) & (mid < STOP_DIP * sq[2:])
+    stops: list[float] = []
+    for i in np.flatnonzero(dip) + 1:
+        stops = _add_stop(stops, _stop_near(path, acc, g, int(i)), g)
+    return stops
+
+
+def _stop_near(path: _Path, acc: FloatArray, grid: FloatArray, i: int) -> float:
+    """The stop for a slow gridpoint ``grid[i]``: the point of ``[grid[i-1], grid[i+1]]``
+    among the gridpoint and the spline's knots with the largest ``max_j |q_j''| / a_j``."""
+    lo_s, hi_s = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    cand = np.concatenate([[grid[i]], path.sigma[(path.sigma > lo_s) & (path.sigma < hi_s)]])
+    curv = np.max(np.abs(path(cand, 2)) / acc[None, :], axis=1)
+    return float(cand[int(np.argmax(curv))])
+
+
+def _add_stop(stops: list[float], s_stop: float, grid: FloatArray) -> list[float]:
+    """``stops`` with ``s_stop`` added, sorted, unless it is within two stages of an end or
+    of another stop."""
+    gap = 2.0 * float(np.max(np.diff(grid)))
+    if s_stop < gap or s_stop > 1.0 - gap or any(abs(s_stop - v) < gap for v in stops):
+        return stops
+    return sorted([*stops, s_stop])
+
+
+def _profile_duration(profile: _Profile) -> float:
+    """TOPPRA's own duration of its profile (constant path acceleration per stage), s."""
+    sd = np.sqrt(profile.x)
+    return float(np.sum(2.0 * np.diff(profile.grid) / np.maximum(sd[:-1] + sd[1:], 1e-300)))
+
+
+def _jerk_timed(
+    tp: Any,
+    profile: _Profile,
+    path: _Path,
+    tip: _Tip,
+    vel: FloatArray,
+    acc: FloatArray,
+    jerk: FloatArray,
+    tip_max: float,
+    n_grid: int,
+    period: float,
+) -> tuple[_Samples | None, str, list[float]]:
+    """The jerk-limited samples, the reason there are none, and the interior stops used.
+
+    First with the stops TOPPRA's profile shows (``_interior_stops``, often none). Where the
+    result still takes more than ``CRAWL_RATIO`` times TOPPRA's own duration, the law crawls
+    past a near-stop that TOPPRA's dip did not mark (seen: ``sqrt(x)`` at 12 % of its
+    neighbours, 21.8 s against 3.0 s): a stop is added where the law is slowest against
+    TOPPRA, and it is timed again, up to ``STOP_ROUNDS`` times; the fastest result is kept."""
+    stops = _interior_stops(profile, path, acc)
+    t_ref = _profile_duration(profile)
+    best: tuple[_Samples, list[float]] | None = None
+    why = ""
+    for _ in range(STOP_ROUNDS + 1):
+        smp, why = _jerk_pieces(
+            tp, profile, stops, path, tip, vel, acc, jerk, tip_max, n_grid, period
+        )
+        if smp is None:
+            break
+        if best is None or smp.t[-1] < best[0].t[-1]:
+            best = (smp, stops)
+        if smp.t[-1] <= CRAWL_RATIO * t_ref:
+            break
+        # where the law is slowest against TOPPRA, away from the ends and the stops
+        g = profile.grid
+        ref = np.sqrt(np.interp(smp.sigma, g, profile.x))
+        gap = 2.0 * float(np.max(np.diff(g)))
+        away = (smp.sigma > gap) & (smp.sigma < 1.0 - gap)
+        for v in stops:
+            away &= np.abs(smp.sigma - v) > gap
+        if not away.any():
+            break
+        rel = np.where(away, smp.sd / np.maximum(ref, 1e-300), np.inf)
+        slow = float(smp.sigma[int(np.argmin(rel))])
+        i = int(np.clip(np.searchsorted(g, slow), 1, g.size - 2))
+        i = i if abs(g[i] - slow) <= abs(g[i - 1] - slow) else i - 1
+        more = _add_stop(stops, _stop_near(path, acc, g, i), g)
+        if more == stops:
+            break
+        stops = more
+    if best is None:
+        return None, why, stops
+    return best[0], "", best[1]
+
+
+def _jerk_pieces(
+    tp: Any,
+    profile: _Profile,
+    stops: list[float],
+    path: _Path,
+    tip: _Tip,
+    vel: FloatArray,
+    acc: FloatArray,
+    jerk: FloatArray,
+    tip_max: float,
+    n_grid: int,
+    period: float,
+) -> tuple[_Samples | None, str]:
+    """The path timed as rest-to-rest pieces between ``stops`` (TOPPRA, then the jerk law,
+    on each), joined end to start: at a junction both sides are at rest with zero
+    acceleration, so the joined samples are continuous up to the acceleration and every
+    piece is on the control period's grid (each piece lasts a whole number of periods)."""
+    if not stops:  # one law over the whole path, under its TOPPRA profile
+        law, why = _jerk_law(profile, path, tip, vel, acc, jerk, tip_max, period)
+        return (None, why) if law is None else (_sample_jerk(law, path, tip), "")
+    bounds = [0.0, *stops, 1.0]
+    parts: list[_Samples] = []
+    for a, b in itertools.pairwise(bounds):
+        piece = _SubPath(path, a, b)
+        ptip = _SubTip(tip, piece)
+        prof, why = _solve(tp, piece, ptip, vel, acc, tip_max, n_grid, 0.0)
+        if prof is None:
+            return None, f"piece {100 * a:.0f}-{100 * b:.0f}% of the path: {why}"
+        law, why = _jerk_law(prof, piece, ptip, vel, acc, jerk, tip_max, period)
+        if law is None:
+            return None, f"piece {100 * a:.0f}-{100 * b:.0f}% of the path: {why}"
+        smp = _sample_jerk(law, piece, ptip)
+        parts.append(
+            dataclasses.replace(smp, sigma=a + smp.sigma * piece.length, sd=smp.sd * piece.length)
+        )
+    fields = [f.name for f in dataclasses.fields(_Samples)]
+    joined: dict[str, list[FloatArray]] = {name: [] for name in fields}
+    t0 = 0.0
+    for k, part in enumerate(parts):
+        skip = 0 if k == 0 else 1  # the junction sample is the previous piece's last
+        for name in fields:
+            v = getattr(part, name)
+            joined[name].append((v + t0 if name == "t" else v)[skip:])
+        t0 += float(part.t[-1])
+    return _Samples(**{name: np.concatenate(v) for name, v in joined.items()}), ""
 
 
 def _sample(profile: _Profile, path: _Path, tip: _Tip, period: float) -> _Samples:
@@ -1149,16 +1354,24 @@ def time_parameterize(
                 attempts=attempt,
             )
         if jerk_limited:
-            law, why = _jerk_law(profile, path, tip_model, vel_i, acc_i, jerk_i, tip_i, period)
-            if law is None:
+            timed, why, stops = _jerk_timed(
+                tp, profile, path, tip_model, vel_i, acc_i, jerk_i, tip_i, n_grid, period
+            )
+            if timed is None:
                 return result(
                     TimingStatus.INFEASIBLE,
                     f"no jerk-limited time parameterisation: {why}",
                     limit_ratios=last_ratios,
                     attempts=attempt,
                 )
-            smp = _sample_jerk(law, path, tip_model)
+            smp = timed
             how = f"jerk-limited under TOPPRA's {profile.grid.size}-gridpoint profile"
+            if stops:
+                at = ", ".join(f"{100 * v:.1f}%" for v in stops)
+                how = (
+                    f"jerk-limited in {len(stops) + 1} rest-to-rest pieces (the path must "
+                    f"stop at {at} of its length, where it turns too sharply to pass)"
+                )
         else:
             smp = _sample(profile, path, tip_model, period)
             how = f"TOPPRA alone, {profile.grid.size} gridpoints"

@@ -161,24 +161,53 @@ def check_random_path(q: FloatArray, tip_speed: float) -> Trajectory:
     r = traj.limit_ratios
     assert r is not None
     assert max(*r.qd, *r.qdd, *r.qddd, r.tip_speed) > 0.9, r
+    # the jerk limit costs a few per cent against TOPPRA alone, never a crawl (case 5 took
+    # 270 s against 6.1 s: its path must stop at 58 %, see the next test)
+    alone = time_parameterize(q, robot(), kin(), tip_speed_max_mm_s=tip_speed, jerk_limited=False)
+    assert alone.ok, alone.reason
+    assert traj.duration_s <= 1.25 * alone.duration_s, (traj.reason, alone.reason)
     return traj
 
 
-#: A known defect (issue note): on some wiggly paths TOPPRA's profile nearly stops at one
-#: gridpoint (sqrt(x) ~ 1e-4 between neighbours of ~0.3) and the jerk-limited law under it
-#: crawls there; the result keeps every limit but nothing is near one. Strict: once fixed,
-#: these fail as XPASS and the marks go.
-CRAWLS = pytest.mark.xfail(
+@pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="known defect: the jerk-limited law crawls under a TOPPRA profile that nearly "
-    "stops at one gridpoint (case 5: 270 s for a path TOPPRA alone times in 6.1 s)",
+    reason="known defect: a path with a sharp turn that TOPPRA passes at speed (no dip) is "
+    "crawled through, probably because the LP bounds the jerk over a whole stage with the "
+    "largest q''' of the spline's knots in it (246.6 s with a stop added there, 5610 s "
+    "without, against "
+    "TOPPRA's 46.2 s); a finer LP grid near such knots is the fix",
 )
+def test_a_sharp_turn_without_a_dip_is_timed_near_toppra() -> None:
+    rng = np.random.default_rng([4242, 213])  # case 213 of a 300-path sweep like the above
+    rob = robot()
+    lo, hi = rob.q_min_rad, rob.q_max_rad
+    n_ctrl = int(rng.integers(4, 8))
+    spread = float(rng.uniform(0.05, 0.5))
+    centre = lo + (hi - lo) * rng.uniform(0.3, 0.7, 5)
+    ctrl = np.clip(centre + rng.uniform(-spread, spread, (n_ctrl, 5)), lo, hi)
+    check_random_path(smooth_path(ctrl), 20.0)
 
 
-@pytest.mark.parametrize(
-    "case", [pytest.param(c, marks=CRAWLS) if c == 5 else c for c in range(12)]
-)
+def test_a_path_that_must_stop_inside_is_timed_as_rest_to_rest_pieces() -> None:
+    """Case 5 of the sweep turns so sharply at 58 % of its length that TOPPRA's speed falls to
+    nothing at one gridpoint (sqrt(x) 7e-5 between 0.056 and 0.097): the jerk-limited law
+    crawled there (270 s against TOPPRA's 6.1 s). It now stops there, at rest with zero
+    acceleration, and starts again: the whole within every limit, in TOPPRA's time."""
+    q, tip_speed = random_smooth_path(5)
+    traj = check_random_path(q, tip_speed)
+    assert_jerk_limited(traj)
+    assert "2 rest-to-rest pieces" in traj.reason and "57.8%" in traj.reason, traj.reason
+    assert traj.duration_s < 7.0, traj.reason
+    # the stop: one sample at rest inside the trajectory, with zero acceleration
+    speed = np.linalg.norm(traj.qd_rad_s, axis=1)
+    rest = np.flatnonzero(speed[1:-1] == 0.0) + 1
+    assert rest.size == 1, rest
+    assert np.all(traj.qdd_rad_s2[rest[0]] == 0.0)
+    assert 0.3 < traj.t_s[rest[0]] / traj.duration_s < 0.7
+
+
+@pytest.mark.parametrize("case", range(12))
 def test_limits_hold_on_random_smooth_paths(case: int) -> None:
     check_random_path(*random_smooth_path(case))
 
