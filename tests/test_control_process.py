@@ -125,7 +125,14 @@ def test_status_reports_the_realtime_policy_in_force(arm: ProcessArmControl) -> 
         assert "SCHED_FIFO" in out, out
         # the threads that serve the service run one level below the loop; the SYNC,
         # receive, quick-stop, watchdog and servo threads keep the loop's priority
+        # each thread names and demotes itself as it starts: give them the time to run
+        t_end = time.monotonic() + 10.0
         threads = thread_priorities(st.pid)
+        while time.monotonic() < t_end and not all(
+            any(n == want for n, _ in threads) for want in SERVICE_THREADS
+        ):
+            time.sleep(0.05)
+            threads = thread_priorities(st.pid)
         served = {n: p for n, p in threads if n.startswith(SERVICE_THREADS)}
         assert {n for n in served} == set(SERVICE_THREADS), threads
         assert set(served.values()) == {st.realtime.priority - 1}, threads
