@@ -11,8 +11,14 @@ a move under a 16 MiB payload flood, each beside its quiet peer measured in the 
    takes them (the transport drops them before they are copied into Python: its
    ``max_message_size``) while a first one times ``plan`` round trips, then a move runs
    under the flood; the peer rows are the same without the flood.
+3. **Consecutive moves under both floods** (issue 10's acceptance): ``--moves`` moves in a
+   row between two tips at 250 Hz with recording on, while one client floods ``plan`` with
+   real plans (a new goal each, so each is planned) and another with 16 MiB payloads; the
+   peer is the same number of moves with no flood. Each move's outcome is counted, timing
+   stops (feedback age, late cycles, deadline, heartbeat, the drives' SYNC loss) apart, with
+   the worst cycle lateness the control process measured.
 
-    .venv/bin/python -m benchmarks.command_path [--runs 12]
+    .venv/bin/python -m benchmarks.command_path [--runs 12] [--moves 50]
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import socket
 import tempfile
 import threading
@@ -160,6 +167,76 @@ def _flooder(endpoint: str, stop: threading.Event, sent: list[int]) -> None:
             sent[0] += 1
 
 
+TIMING_STOP = re.compile(
+    r"feedback age|feedback [\d.]+ ms old|feedback stale|late|deadline|heartbeat|0x8100|0x8130"
+)
+
+
+def moves_rows(endpoint: str, c: SaroaClient, moves: int) -> None:
+    print(f"\n3. {moves} consecutive moves, recording on, without and with both floods")
+    for flood in (False, True):
+        stop = threading.Event()
+        sent, plans = [0], [0]
+        threads = [
+            threading.Thread(target=_flooder, args=(endpoint, stop, sent), daemon=True),
+            threading.Thread(target=_plan_flooder, args=(endpoint, stop, plans), daemon=True),
+        ]
+        if flood:
+            for th in threads:
+                th.start()
+            time.sleep(1.0)
+        outcomes: dict[str, int] = {}
+        timing: list[str] = []
+        late_max_ms: list[float] = []
+        late_cycles = 0
+        for k in range(moves):
+            goal = FAR if k % 2 == 0 else HOME
+            try:
+                resp, final = c.execute_and_wait(
+                    api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm=goal)))
+                )
+            except ServiceError as exc:
+                outcomes["client error"] = outcomes.get("client error", 0) + 1
+                print(f"      move {k}: {exc}")
+                continue
+            result: str = (final.result or "none") if final is not None else "rejected"
+            reason = final.reason if final is not None else resp.reason
+            if result == "stopped_by_safety" and TIMING_STOP.search(reason):
+                result = "timing stop"
+                timing.append(reason)
+            outcomes[result] = outcomes.get(result, 0) + 1
+            metrics = (final.metrics or {}) if final is not None else {}
+            jitter = metrics.get("period_jitter_s") or {}
+            if jitter.get("max") is not None:
+                late_max_ms.append(1e3 * float(jitter["max"]))
+            late_cycles += int(metrics.get("late_cycles") or 0)
+            if result != "succeeded":
+                print(f"      move {k}: {result}: {reason}")
+                _recover(c)
+        stop.set()
+        if flood:
+            for th in threads:
+                th.join(5.0)
+        label = f"flood ({sent[0]} x 16 MiB, {plans[0]} plans)" if flood else "quiet (peer)"
+        worst = f"{max(late_max_ms):.2f} ms" if late_max_ms else "n/a"
+        counts = ", ".join(f"{v} {k}" for k, v in sorted(outcomes.items()))
+        print(
+            f"   {label:40s} {counts}; timing stops {len(timing)}; late cycles {late_cycles}; "
+            f"worst period error {worst}"
+        )
+
+
+def _plan_flooder(endpoint: str, stop: threading.Event, plans: list[int]) -> None:
+    """Real plans back to back, each to a new goal near NEAR (so none is a cache hit)."""
+    rng = np.random.default_rng(7)
+    with SaroaClient(endpoint, timeout_s=30.0) as f:
+        while not stop.is_set():
+            goal = tuple(float(v) for v in np.asarray(NEAR) + rng.uniform(-8.0, 8.0, 3))
+            with contextlib.suppress(Exception):
+                f.plan(api.PlanRequest(goal=api.TipTarget(tip_mm=goal)))
+            plans[0] += 1
+
+
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -171,6 +248,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=12, help="estops per body")
     ap.add_argument("--flood-s", type=float, default=6.0, help="seconds of plans per row")
+    ap.add_argument("--moves", type=int, default=50, help="consecutive moves per row (0: skip)")
+    ap.add_argument("--only-moves", action="store_true", help="run section 3 only")
     args = ap.parse_args()
     d = Path(tempfile.mkdtemp(prefix="saroa-cmdpath-"))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -179,7 +258,7 @@ def main() -> None:
         data_dir=d,
         recordings_dir=d / "rec",
         journal_path=d / "j.jsonl",
-        record=False,
+        record=bool(args.moves),  # section 3 records, as the product does by default
     )
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     svc = SaroaService(s)
@@ -190,8 +269,11 @@ def main() -> None:
         with SaroaClient(endpoint, timeout_s=60.0) as c:
             assert c.command("enable").ok
             _recover(c)
-            estop_rows(svc, c, args.runs)
-            flood_rows(endpoint, c, args.flood_s)
+            if not args.only_moves:
+                estop_rows(svc, c, args.runs)
+                flood_rows(endpoint, c, args.flood_s)
+            if args.moves:
+                moves_rows(endpoint, c, args.moves)
     finally:
         svc.stop("benchmark done")
     print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
