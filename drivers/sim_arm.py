@@ -36,7 +36,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import FrameType, TracebackType
 from typing import Any, Self
@@ -560,6 +560,58 @@ class _Delayed:
     data: bytes
 
 
+class FrameRecord:
+    """The latest ``capacity`` frames (time s, COB-ID, data), in preallocated numpy rings.
+
+    Not a deque of tuples: the garbage collector traverses every item of a container it
+    tracks, untracked tuples included, so a full collection over 2 000 000 recorded frames
+    took 60-120 ms here, and the simulated drives (at FIFO 30) stalled that long: after
+    about 45 moves in a row ``saroa serve``'s embedded default started stopping them for
+    feedback age and late cycles (``benchmarks/command_path.py`` section 3). These arrays
+    hold no Python objects. Thread-safe; iteration returns a snapshot, oldest first.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity = {capacity} must be >= 1")
+        self.capacity = int(capacity)
+        self._t = np.zeros(self.capacity)
+        self._cob = np.zeros(self.capacity, dtype=np.uint16)
+        self._dlc = np.zeros(self.capacity, dtype=np.uint8)
+        self._data = np.zeros((self.capacity, 8), dtype=np.uint8)
+        self._n = 0  # frames appended since the last clear
+        self._lock = threading.Lock()
+
+    def append(self, t_s: float, cob_id: int, data: bytes) -> None:
+        with self._lock:
+            i = self._n % self.capacity
+            self._t[i] = t_s
+            self._cob[i] = cob_id
+            k = min(len(data), 8)
+            self._dlc[i] = k
+            self._data[i, :k] = np.frombuffer(data[:k], dtype=np.uint8)
+            self._n += 1
+
+    def clear(self) -> None:
+        with self._lock:
+            self._n = 0
+
+    def __len__(self) -> int:
+        return min(self._n, self.capacity)
+
+    def snapshot(self) -> list[tuple[float, int, bytes]]:
+        """Every recorded frame, oldest first."""
+        with self._lock:
+            n, cap = self._n, self.capacity
+            order = np.arange(n) if n <= cap else (np.arange(cap) + n) % cap
+            t, cob = self._t[order], self._cob[order]
+            dlc, data = self._dlc[order], self._data[order]
+        return [(float(t[k]), int(cob[k]), data[k, : dlc[k]].tobytes()) for k in range(order.size)]
+
+    def __iter__(self) -> Iterator[tuple[float, int, bytes]]:
+        return iter(self.snapshot())
+
+
 class SimArm:
     """Five simulated CiA 402 drives sharing one python-can bus connection.
 
@@ -648,7 +700,7 @@ class SimArm:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
-        self.frames: deque[tuple[float, int, bytes]] = deque(maxlen=max(record_frames, 1))
+        self.frames = FrameRecord(max(record_frames, 1))
         """With ``record_frames`` > 0, the latest that many frames seen on the bus both ways
         (time, COB-ID, data): the arm's view of the wire (``saroa run`` counts from it)."""
         self._record = record_frames > 0
@@ -707,7 +759,7 @@ class SimArm:
             with self._lock:
                 self.last_host_frame_s = now
                 if self._record:
-                    self.frames.append((now, msg.arbitration_id, bytes(msg.data)))
+                    self.frames.append(now, msg.arbitration_id, bytes(msg.data))
                 self._dispatch(msg.arbitration_id, bytes(msg.data), now)
         except Exception:
             self.rx_errors += 1
@@ -817,7 +869,7 @@ class SimArm:
 
     def _send(self, cob_id: int, data: bytes) -> None:
         if self._record:
-            self.frames.append((self.clock.monotonic(), cob_id, data))
+            self.frames.append(self.clock.monotonic(), cob_id, data)
         try:
             self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
         except can.CanError:

@@ -10,6 +10,7 @@ import json
 import math
 import struct
 import uuid
+from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,13 @@ from drivers.base import ManualClock
 from drivers.cia402 import Cia402State as S
 from drivers.cia402 import NmtCommand, PositionScale
 from drivers.errors import InvalidInputError
-from drivers.sim_arm import DEFAULT_QD_MAX_RAD_S, DEFAULT_QDD_MAX_RAD_S2, SimArm, main
+from drivers.sim_arm import (
+    DEFAULT_QD_MAX_RAD_S,
+    DEFAULT_QDD_MAX_RAD_S2,
+    FrameRecord,
+    SimArm,
+    main,
+)
 from planning.robot import RobotDescription
 
 DT = 0.004
@@ -627,3 +634,39 @@ def test_main_writes_the_report_at_the_end(tmp_path: Path) -> None:
     np.testing.assert_allclose([n["position_rad"] for n in r["nodes"]], q0, atol=1e-5)
     assert list(tmp_path.iterdir()) == [path]  # the temporary file was renamed
     assert main([*args, "--report-json", str(tmp_path / "no-such-dir" / "r.json")]) == 1
+
+
+# --- the frame record ---------------------------------------------------------------------------
+
+
+def test_frame_record_keeps_the_latest_frames_in_order_across_wrap_around() -> None:
+    rec = FrameRecord(4)
+    assert len(rec) == 0 and list(rec) == []
+    for k in range(6):
+        rec.append(float(k), 0x180 + k, bytes([k] * (k % 9)))
+    assert len(rec) == 4
+    assert list(rec) == [(float(k), 0x180 + k, bytes([k] * (k % 9))) for k in range(2, 6)]
+    rec.append(9.5, 0x080, b"")  # a SYNC: no data
+    assert list(rec)[-1] == (9.5, 0x080, b"")
+    rec.clear()
+    assert len(rec) == 0 and list(rec) == []
+    with pytest.raises(ValueError):
+        FrameRecord(0)
+
+
+def test_frame_record_gives_the_garbage_collector_nothing_per_frame_to_traverse() -> None:
+    """A deque of 2 000 000 (t, cob, data) tuples cost every full collection of the
+    simulated drives' process 60-120 ms (it visits each item, tracked or not), and those
+    pauses stopped moves after about 45 in a row; the record holds no Python object per
+    frame, so what a collection visits from it does not grow with the frames."""
+    import gc
+
+    rec = FrameRecord(200_000)
+    for k in range(200_000):
+        rec.append(k * 1e-3, 0x181, b"\x01\x02\x03\x04\x05\x06")
+    reachable = [x for v in vars(rec).values() for x in gc.get_referents(v)]
+    assert len(reachable) < 50, len(reachable)
+    # the deque it replaces: every frame is visited
+    old = deque((k * 1e-3, 0x181, b"\x01") for k in range(200_000))
+    assert len(gc.get_referents(old)) == 200_000
+    assert len(rec) == 200_000 and list(rec)[-1] == (199.999, 0x181, b"\x01\x02\x03\x04\x05\x06")
