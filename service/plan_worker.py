@@ -133,14 +133,23 @@ def run_resume(job: ResumeJob) -> ResumePlan:
     )
 
 
+#: The planning process's nice value. Not 19: the control loop runs SCHED_FIFO in its own
+#: process, which no nice value competes with, and at nice 19 (CFS weight 15 against 1024)
+#: a 16 MiB payload flood on the service's zenoh edge (nice 0) starved the planner: an
+#: execute's plan went unanswered for over 60 s, the operation stuck in "preparing", after
+#: 22 moves of ``benchmarks/command_path.py`` section 3. At nice 5 (weight 335) it keeps about
+#: a quarter of a CPU against such a flood, and yields to the control process's fallback
+#: (SCHED_OTHER nice -10, weight 9548) where real-time priority is refused.
+PLANNING_NICE = 5
+
+
 def _lower_priority() -> None:
-    """The planning process yields the CPU to the control process (nice 19): on a 2-core
-    machine a busy planner would otherwise delay the SYNC cycle's thread."""
+    """The planning process runs at :data:`PLANNING_NICE`."""
     import contextlib
     import os
 
     with contextlib.suppress(OSError):  # not permitted: planning works, only less politely
-        os.nice(19)
+        os.nice(PLANNING_NICE - os.nice(0))
 
 
 def _warm() -> bool:

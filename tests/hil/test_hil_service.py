@@ -119,7 +119,7 @@ out["reset"] = c.command("reset").model_dump()
 req = api.ExecuteRequest(plan=api.PlanRequest(goal=api.TipTarget(tip_mm={GOAL_TIP_MM!r})))
 timing = re.compile({TIMING_STOPS.pattern!r})
 # as an operator plans before executing: the first plan builds the scene's roadmap, which
-# takes minutes in this guest at the planning process's nice 19; the execute's plan is cached
+# takes minutes in this guest at the planning process's nice 5; the execute's plan is cached
 for _ in range(2):
     try:
         p0 = c.plan(req.plan)
@@ -167,7 +167,7 @@ hil_bg sim nice -n -10 "$PY" -m service.cli sim-arm --interface socketcan \\
     --channel "$CAN_CHANNEL" --initial-rad "$Q0" --report-json "$OUT/sim.json" \\
     --sync-loss-timeout-s 0.15
 hil_wait_line "$OUT/sim.err" "$SIM_READY" 60 || exit 91
-# the control process before clients and its own planner (nice 19 on top of this), as a
+# the control process before clients and its own planner (nice 5), as a
 # deployment would run it (ros2_control gives its loop real-time priority)
 hil_bg serve nice -n -5 "$PY" -m service.cli serve --config "$WORK/saroa.toml"
 hil_bg client "$PY" "$WORK/client.py"

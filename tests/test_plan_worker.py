@@ -1,0 +1,27 @@
+"""The planning process: its priority against the service and the control process."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from service.plan_worker import PLANNING_NICE, PlanWorker
+
+
+def _nice(pid: int) -> int:
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat[stat.rindex(")") + 2 :].split()[16])  # field 19 of proc(5): nice
+
+
+def test_the_planning_process_runs_at_nice_5_not_19() -> None:
+    """At nice 19 a 16 MiB payload flood on the service's edge starved the planner (an
+    execute's plan unanswered for over 60 s); the control loop, SCHED_FIFO in its own process,
+    needs no planner that polite."""
+    w = PlanWorker()
+    try:
+        assert w.wait_ready(120.0)
+        pids = list(w._pool._processes)
+        assert len(pids) == 1 and pids[0] != os.getpid()
+        assert _nice(pids[0]) == PLANNING_NICE == 5
+    finally:
+        w.close()
