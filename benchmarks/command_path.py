@@ -172,9 +172,9 @@ TIMING_STOP = re.compile(
 )
 
 
-def moves_rows(endpoint: str, c: SaroaClient, moves: int) -> None:
+def moves_rows(endpoint: str, c: SaroaClient, moves: int, rows: tuple[bool, ...]) -> None:
     print(f"\n3. {moves} consecutive moves, recording on, without and with both floods")
-    for flood in (False, True):
+    for flood in rows:
         stop = threading.Event()
         sent, plans = [0], [0]
         threads = [
@@ -189,6 +189,7 @@ def moves_rows(endpoint: str, c: SaroaClient, moves: int) -> None:
         timing: list[str] = []
         late_max_ms: list[float] = []
         late_cycles = 0
+        dumped = False
         for k in range(moves):
             goal = FAR if k % 2 == 0 else HOME
             try:
@@ -198,6 +199,9 @@ def moves_rows(endpoint: str, c: SaroaClient, moves: int) -> None:
             except ServiceError as exc:
                 outcomes["client error"] = outcomes.get("client error", 0) + 1
                 print(f"      move {k}: {exc}")
+                if "timeout" in str(exc) and not dumped:
+                    dumped = True
+                    _dump_service_threads()
                 continue
             result: str = (final.result or "none") if final is not None else "rejected"
             reason = final.reason if final is not None else resp.reason
@@ -226,6 +230,19 @@ def moves_rows(endpoint: str, c: SaroaClient, moves: int) -> None:
         )
 
 
+def _dump_service_threads() -> None:
+    """Where the in-process service's threads are (the first time a move times out)."""
+    import sys
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    for ident, frame in sys._current_frames().items():
+        name = names.get(ident, "?")
+        if name.startswith(("saroa", "prepare", "lifecycle")) or "prepar" in name:
+            stack = "".join(traceback.format_stack(frame)[-6:])
+            print(f"      thread {name}:\n{stack}")
+
+
 def _plan_flooder(endpoint: str, stop: threading.Event, plans: list[int]) -> None:
     """Real plans back to back, each to a new goal near NEAR (so none is a cache hit)."""
     rng = np.random.default_rng(7)
@@ -250,6 +267,7 @@ def main() -> None:
     ap.add_argument("--flood-s", type=float, default=6.0, help="seconds of plans per row")
     ap.add_argument("--moves", type=int, default=50, help="consecutive moves per row (0: skip)")
     ap.add_argument("--only-moves", action="store_true", help="run section 3 only")
+    ap.add_argument("--flood-only", action="store_true", help="section 3: the flood row only")
     args = ap.parse_args()
     d = Path(tempfile.mkdtemp(prefix="saroa-cmdpath-"))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -273,7 +291,7 @@ def main() -> None:
                 estop_rows(svc, c, args.runs)
                 flood_rows(endpoint, c, args.flood_s)
             if args.moves:
-                moves_rows(endpoint, c, args.moves)
+                moves_rows(endpoint, c, args.moves, (True,) if args.flood_only else (False, True))
     finally:
         svc.stop("benchmark done")
     print(f"\nload average {os.getloadavg()[0]:.1f} at the end")

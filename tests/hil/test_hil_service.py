@@ -144,15 +144,19 @@ for attempt in range(ATTEMPTS):
     # the guest stalled and the service stopped the arm, as it must: bring it back as an
     # operator would (reset; realign first if the quick stop left the pivot), then again
     time.sleep(1.0)  # as an operator would: after the stop has settled
-    reset = c.command("reset")  # refused while the axis is more than 2 mm off the pivot
+    try:
+        reset = c.command("reset").model_dump()  # refused while more than 2 mm off the pivot
+    except ServiceError as exc:  # state_stale while the guest starves: judged by the test
+        reset = {{"ok": False, "reason": f"{{exc.error}}: {{exc.message}}"}}
     # realign when the stop left the axis off the pivot (a plan from the measured state
     # needs it within 0.05 mm, and a reset passes under 2 mm); refused when aligned
-    rec, rec_final = c.recover_and_wait(timeout_s=40.0)
-    out["attempts"][-1]["recovery"] = {{
-        "reset": reset.model_dump(),
-        "recover": rec.model_dump(exclude={{"plan"}}),
-        "final": rec_final.model_dump() if rec_final else None,
-    }}
+    try:
+        rec, rec_final = c.recover_and_wait(timeout_s=40.0)
+        recd = rec.model_dump(exclude={{"plan"}})
+        recf = rec_final.model_dump() if rec_final else None
+    except ServiceError as exc:  # CI once: "state_stale: recover: no valid measured state"
+        recd, recf = {{"accepted": False, "reason": f"{{exc.error}}: {{exc.message}}"}}, None
+    out["attempts"][-1]["recovery"] = {{"reset": reset, "recover": recd, "final": recf}}
 out["execute"], out["final"] = out["attempts"][-1]["execute"], out["attempts"][-1]["final"]
 out["state1"] = c.state().model_dump()
 c.close()

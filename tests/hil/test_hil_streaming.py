@@ -59,6 +59,9 @@ TIMING_CHECKS = (
     "(last 0x8130)",
     # the reset's wait for rest timed out in the starved guest before any motion
     "arm not at rest within",
+    # the spawned control process's first command (hello) went unanswered within the link's
+    # command timeout: the guest ran the FIFO 30 drives and nothing else (CI, once)
+    "control process started, but no control process: timed out",
 )
 """Stop and rejection reasons that mean "this machine was too slow", not "the stream was bad";
 so does a run whose own cycle was ever late by more than half a period (natively: < 4 ms)."""
