@@ -12,6 +12,7 @@ roadmaps cached per scene, planner and seed (an LRU of
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import multiprocessing
 import time
 from dataclasses import dataclass
@@ -211,5 +212,16 @@ class PlanWorker:
         return bool(self._warm.result(timeout=timeout_s))
 
     def close(self) -> None:
-        """Stop the process; idempotent."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        """Stop the process at once, whatever it is computing (planning is pure: nothing is
+        lost but the answer); idempotent. Waiting for the running job made ``saroa serve``'s
+        stop as long as a warm-up or a roadmap build (CI: SIGTERM right after start-up hit
+        the 1.8 s exit backstop). Jobs still waiting are cancelled; a caller of a running
+        one gets ``BrokenProcessPool``."""
+        procs = list((getattr(self._pool, "_processes", None) or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.terminate()
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.join(timeout=1.0)

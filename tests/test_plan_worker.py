@@ -25,3 +25,20 @@ def test_the_planning_process_runs_at_nice_5_not_19() -> None:
         assert _nice(pids[0]) == PLANNING_NICE == 5
     finally:
         w.close()
+
+
+def test_close_does_not_wait_for_the_running_job() -> None:
+    """``saroa serve``'s stop closed the planning process by waiting for its running job (a
+    warm-up, a roadmap build): SIGTERM right after start-up hit the 1.8 s exit backstop."""
+    import time
+
+    w = PlanWorker()
+    assert w.wait_ready(120.0)
+    (proc,) = list(w._pool._processes.values())
+    w._pool.submit(time.sleep, 30.0)  # a job that would hold it for 30 s
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    w.close()
+    assert time.monotonic() - t0 < 3.0
+    assert not proc.is_alive()
+    w.close()  # idempotent

@@ -294,7 +294,12 @@ def _assert_streamed_before(s: Session, t_action: float) -> None:
         assert rpdo and rpdo[-1][2] == cia402.CW_ENABLE_OPERATION, rpdo[-5:]  # no stop yet
     moving = [r for r in s.rpdo(4) if r[0] < t_action][-3:]
     assert len({target for _, target, _ in moving}) >= 2, moving
-    assert [e for e in s.emcy() if e[0] < t_action] == []  # no drive complained before
+    early = [e for e in s.emcy() if e[0] < t_action]
+    if early and s.result.backend == "uml" and {c for _, _, c in early} == {EMCY_HEARTBEAT}:
+        # the drives missed the host's heartbeat for 250 ms before the action: the one-CPU
+        # guest ran the FIFO 30 drives, not the host (CI: every 1-2 s while streaming)
+        pytest.xfail(f"user-mode Linux starved the host heartbeat before the action: {early[:3]}")
+    assert early == []  # no drive complained before
 
 
 def test_stream_over_vcan0_follows_the_trajectory(
