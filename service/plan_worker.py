@@ -222,6 +222,13 @@ class PlanWorker:
         for proc in procs:
             with contextlib.suppress(Exception):
                 proc.terminate()
+        # the pool's own thread may reap a worker first (then this thread's waitpid fails
+        # and ``is_alive``/``join`` see it alive until their timeout): poll the exit code,
+        # which whichever thread reaps it sets
+        t_end = time.monotonic() + 1.0
+        while any(p.exitcode is None for p in procs) and time.monotonic() < t_end:
+            time.sleep(0.01)
         for proc in procs:
-            with contextlib.suppress(Exception):
-                proc.join(timeout=1.0)
+            if proc.exitcode is None:  # still there after 1 s of SIGTERM: SIGKILL
+                with contextlib.suppress(Exception):
+                    proc.kill()

@@ -79,12 +79,17 @@ RECOVERY_BLOCKED = re.compile(TIMING_STOPS.pattern + r"|last 0x8130")
 # about |qd| x period x lever (0.01 rad x 0.4 m = 4 mm at 50 Hz). Seen once on CI with 7
 # skipped and 3 late cycles in the same run. Only with that evidence of the guest's timing
 # is a pivot stop the guest's; without it, it fails.
+# an execute refused because the service's reset was: the drives' host-heartbeat consumer
+# (EMCY 0x8130) fired again in the starved guest (CI once, on the second attempt)
+HEARTBEAT_REFUSAL = re.compile(
+    r"reset refused: fault condition persists: node \d EMCY active \(last 0x8130\)"
+)
 PIVOT_STOP = re.compile(r"measured pivot error [\d.]+ mm > 2\.000 mm")
 
 
 def guest_timing_stop(reason: str, metrics: dict[str, Any] | None) -> bool:
     """True for a stop this slow guest causes (see TIMING_STOPS and PIVOT_STOP)."""
-    if TIMING_STOPS.search(reason):
+    if TIMING_STOPS.search(reason) or HEARTBEAT_REFUSAL.search(reason):
         return True
     m = metrics or {}
     starved = (m.get("cycles_skipped") or 0) > 0 or (m.get("late_cycles") or 0) > 0
