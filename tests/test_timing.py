@@ -136,12 +136,13 @@ def smooth_path(ctrl: FloatArray, n: int = 200) -> FloatArray:
 # --------------------------------------------------------------------------- limits
 
 
-def random_smooth_path(case: int) -> tuple[FloatArray, float]:
+def random_smooth_path(case: int, sweep: int = 20261225) -> tuple[FloatArray, float]:
     """Case ``case`` of the random sweep: a clamped B-spline through 4-7 control points
     spread 0.05-0.5 rad about a point in the middle of the joint ranges, and a tip-speed
     limit of 20, 60 mm/s or none. Drawn with numpy's PCG64 from ``case``: the same paths on
-    every machine (hypothesis, derandomised, drew other examples on CI than here)."""
-    rng = np.random.default_rng([20261225, case])
+    every machine (hypothesis, derandomised, drew other examples on CI than here). ``sweep``:
+    the seed of the sweep the case belongs to."""
+    rng = np.random.default_rng([sweep, case])
     rob = robot()
     lo, hi = rob.q_min_rad, rob.q_max_rad
     n_ctrl = int(rng.integers(4, 8))
@@ -179,14 +180,9 @@ def check_random_path(q: FloatArray, tip_speed: float) -> Trajectory:
     "TOPPRA's 46.2 s); a finer LP grid near such knots is the fix",
 )
 def test_a_sharp_turn_without_a_dip_is_timed_near_toppra() -> None:
-    rng = np.random.default_rng([4242, 213])  # case 213 of a 300-path sweep like the above
-    rob = robot()
-    lo, hi = rob.q_min_rad, rob.q_max_rad
-    n_ctrl = int(rng.integers(4, 8))
-    spread = float(rng.uniform(0.05, 0.5))
-    centre = lo + (hi - lo) * rng.uniform(0.3, 0.7, 5)
-    ctrl = np.clip(centre + rng.uniform(-spread, spread, (n_ctrl, 5)), lo, hi)
-    check_random_path(smooth_path(ctrl), 20.0)
+    q, tip_speed = random_smooth_path(213, sweep=4242)  # of a 300-path sweep like the above
+    assert tip_speed == 20.0
+    check_random_path(q, tip_speed)
 
 
 def test_a_path_that_must_stop_inside_is_timed_as_rest_to_rest_pieces() -> None:
