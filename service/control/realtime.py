@@ -27,8 +27,10 @@ What it does, each step reported in the :class:`RealtimeStatus` it returns:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import sys
@@ -43,12 +45,23 @@ GC_POLICY = (
 )
 
 
-def _mlockall() -> str:
-    """'' on success, else the reason."""
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    """The C library, looked up once (``find_library`` runs ``ldconfig``, a subprocess)."""
     name = ctypes.util.find_library("c")
     if name is None:
+        return None
+    try:
+        return ctypes.CDLL(name, use_errno=True)
+    except OSError:
+        return None
+
+
+def _mlockall() -> str:
+    """'' on success, else the reason."""
+    libc = _libc()
+    if libc is None:
         return "mlockall: libc not found"
-    libc = ctypes.CDLL(name, use_errno=True)
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
         err = ctypes.get_errno()
         return f"mlockall: {os.strerror(err)} (errno {err})"
@@ -126,14 +139,11 @@ SERVICE_THREAD_DEMOTION = 1
 def name_native_thread(name: str) -> None:
     """Give the calling thread its kernel name (``comm``, 15 bytes), as ``ps -L``, ``perf``
     and ``/proc/PID/task/TID/comm`` show it. Linux only; elsewhere, and on failure, nothing."""
-    libc_name = ctypes.util.find_library("c")
-    if not libc_name:
+    libc = _libc()
+    if libc is None:
         return
-    try:
-        libc = ctypes.CDLL(libc_name, use_errno=True)
+    with contextlib.suppress(AttributeError):  # no prctl outside Linux
         libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
-    except (OSError, AttributeError):
-        return
 
 
 def demote_service_thread(loop: RealtimeStatus) -> str:
